@@ -2,9 +2,13 @@
 
 from .bandit_loop import run_bandit
 from .dagger import ExpertRelabel, expert_action
+from .fast_rollout import VectorGymEnv, epoch_minibatches, loss_data_keys
 
 __all__ = [
     "ExpertRelabel",
+    "VectorGymEnv",
+    "epoch_minibatches",
     "expert_action",
+    "loss_data_keys",
     "run_bandit",
 ]

@@ -7,9 +7,10 @@
 
 from . import functional, natural_gradient
 from .fitted_q import FittedQLoss, double_q_learning_target, q_learning_target
+from .npg import NPGLoss
 from .ppo import PPOLoss
 from .reinforce import ReinforceLoss
-from .trpo import NPGLoss, TRPOLoss
+from .trpo import TRPOLoss
 
 __all__ = [
     "FittedQLoss",

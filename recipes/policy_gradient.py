@@ -3,8 +3,11 @@
 One top-to-bottom loop behind the recipes ``reinforce-cartpole``, ``ppo-pendulum``, ``trpo-pendulum``,
 ``npg-pendulum``, ``ppo-hopper`` and ``trpo-hopper`` (they differ only in defaults). ``--loss torchrl-ppo``
 runs TorchRL's ``ClipPPOLoss`` in the identical loop. Collects with ``torchrl.collectors.Collector``
-(``MultiSyncCollector`` with ``--workers N``), computes GAE once per batch with TorchRL's estimator, shuffles
-minibatches by indexing the flat batch, logs to CSV, checkpoints (``--resume``), and plots the learning curve.
+(``MultiSyncCollector`` with ``--workers N``) over ``--num-envs`` copies of the env stepped together in each
+process, computes GAE once per batch with TorchRL's estimator, shuffles minibatches with one gather per epoch,
+logs to CSV, checkpoints (``--resume``), and plots the learning curve. The continuous-action policy is by default
+stable-baselines3's: a Gaussian with a state-independent log-std whose samples the env clips to the action
+bounds (``--policy tanh-normal`` for TorchRL's TanhNormal instead).
 
     rlblocks run ppo-pendulum --total-frames 100000 --seed 0
 """
@@ -19,6 +22,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from rlblocks.collectors.fast_rollout import VectorGymEnv, epoch_minibatches, loss_data_keys
 from rlblocks.recipes._config import parse_config
 from rlblocks.recipes.common import (
     load_checkpoint,
@@ -29,6 +33,7 @@ from rlblocks.recipes.common import (
 )
 
 LOSSES = ("reinforce", "ppo", "torchrl-ppo", "trpo", "npg")
+POLICIES = ("normal", "tanh-normal")
 
 
 @dataclass
@@ -45,8 +50,17 @@ class Config:
     clip_epsilon: float = field(default=0.2, metadata={"help": "PPO clip range"})
     entropy_coeff: float = field(default=0.0, metadata={"help": "PPO entropy bonus"})
     delta: float = field(default=0.01, metadata={"help": "TRPO KL radius / NPG step size"})
-    max_grad_norm: float = field(default=0.5, metadata={"help": "gradient clipping of Adam steps"})
+    max_grad_norm: float = field(default=0.5, metadata={"help": "gradient clipping of Adam steps (<= 0: off)"})
+    adam_eps: float = field(default=1e-8, metadata={"help": "Adam epsilon (stable-baselines3 uses 1e-5)"})
+    critic_coeff: float = field(default=1.0, metadata={"help": "weight of the critic loss"})
+    critic_loss: str = field(default="smooth_l1", metadata={"help": "critic loss: smooth_l1, l2 or l1"})
+    normalize_advantage: bool = field(default=False, metadata={"help": "standardise advantages per minibatch"})
+    cg_iters: int = field(default=10, metadata={"help": "conjugate-gradient iterations (TRPO/NPG)"})
     hidden: int = field(default=64, metadata={"help": "width of the two hidden layers (actor and critic)"})
+    ortho_init: bool = field(default=False, metadata={"help": "orthogonal init, gain sqrt(2); heads 0.01 / 1 (SB3)"})
+    policy: str = field(default="normal", metadata={"help": f"continuous-action policy, one of {POLICIES}"})
+    num_envs: int = field(default=8, metadata={"help": "env copies stepped together per collector process"})
+    compile: bool = field(default=False, metadata={"help": "torch.compile the minibatch loss (pays on long runs)"})
     workers: int = field(default=1, metadata={"help": "collector processes (MultiSyncCollector when > 1)"})
     seed: int = field(default=0, metadata={"help": "random seed"})
     device: str = field(default="cpu", metadata={"help": "torch device"})
@@ -56,24 +70,23 @@ class Config:
     resume: bool = field(default=False, metadata={"help": "continue from out_dir/checkpoint.pt"})
 
 
-def make_env(name: str, device: str = "cpu"):
-    from torchrl.envs import Compose, DoubleToFloat, GymEnv, RewardSum, StepCounter, TransformedEnv
-
-    base = GymEnv(name, device=device, categorical_action_encoding=True)
-    env = TransformedEnv(base, Compose(DoubleToFloat(), StepCounter(), RewardSum()))
-    env.train()
-    return env
+def make_env(name: str, device: str = "cpu", num_envs: int = 1):
+    """``num_envs`` copies of a Gymnasium env stepped together (``collectors.fast_rollout.VectorGymEnv``): float32
+    observations, the running ``episode_reward``, and continuous actions clipped to the bounds on their way in (the
+    stored action is the policy's own sample, as stable-baselines3 does)."""
+    return VectorGymEnv(name, num_envs, device=device)
 
 
-def make_actor_critic(env, hidden: int):
-    from tensordict.nn import NormalParamExtractor, TensorDictModule
+def make_actor_critic(env, hidden: int, policy: str = "normal"):
+    from tensordict.nn import AddStateIndependentNormalScale, NormalParamExtractor, TensorDictModule
     from torchrl.data import Categorical as CategoricalSpec
-    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+    from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, TanhNormal, ValueOperator
 
     obs_dim = env.observation_spec["observation"].shape[-1]
-    spec = env.action_spec
+    spec = env.action_spec_unbatched
     discrete = isinstance(spec, CategoricalSpec)
-    out = spec.n if discrete else 2 * spec.shape[-1]
+    act_dim = spec.n if discrete else spec.shape[-1]
+    out = act_dim if discrete or policy == "normal" else 2 * act_dim
     body = MLP(in_features=obs_dim, out_features=out, num_cells=[hidden, hidden], activation_class=torch.nn.Tanh)
     if discrete:
         module = TensorDictModule(body, in_keys=["observation"], out_keys=["logits"])
@@ -82,11 +95,16 @@ def make_actor_critic(env, hidden: int):
             return_log_prob=True,
         )
     else:
-        net = torch.nn.Sequential(body, NormalParamExtractor())
+        if policy == "normal":  # N(mu(s), diag(exp(log_std))), log_std a free parameter initialised at 0
+            net, dist = torch.nn.Sequential(body, AddStateIndependentNormalScale(act_dim)), IndependentNormal
+            dist_kwargs = {"validate_args": False}
+        else:
+            net, dist = torch.nn.Sequential(body, NormalParamExtractor()), TanhNormal
+            dist_kwargs = {"low": spec.space.low, "high": spec.space.high}
         module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
         actor = ProbabilisticActor(
-            module, in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal,
-            distribution_kwargs={"low": spec.space.low, "high": spec.space.high}, return_log_prob=True,
+            module, in_keys=["loc", "scale"], spec=spec, distribution_class=dist, distribution_kwargs=dist_kwargs,
+            return_log_prob=True,
         )
     critic = ValueOperator(
         MLP(in_features=obs_dim, out_features=1, num_cells=[hidden, hidden], activation_class=torch.nn.Tanh),
@@ -95,25 +113,48 @@ def make_actor_critic(env, hidden: int):
     return actor, critic
 
 
+@torch.no_grad()
+def orthogonal_init_(module: torch.nn.Module, head_gain: float) -> None:
+    """Orthogonal weights with gain sqrt(2) and zero biases for the hidden layers, ``head_gain`` for the output
+    layer (stable-baselines3's ``ortho_init``: 0.01 for the policy head, 1 for the value head)."""
+    layers = [m for m in module.modules() if isinstance(m, torch.nn.Linear)]
+    for i, layer in enumerate(layers):
+        torch.nn.init.orthogonal_(layer.weight, gain=head_gain if i == len(layers) - 1 else math.sqrt(2))
+        torch.nn.init.zeros_(layer.bias)
+
+
 def make_loss(cfg: Config, actor, critic):
+    """The loss, on the modules' own parameters (``functional=False``: the collector's policy is the actor)."""
     from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
     from rlblocks.losses import NPGLoss, PPOLoss, ReinforceLoss, TRPOLoss
 
+    common = dict(critic_coeff=cfg.critic_coeff, loss_critic_type=cfg.critic_loss,
+                  normalize_advantage=cfg.normalize_advantage, functional=False)
     if cfg.loss == "reinforce":
-        return ReinforceLoss(actor, critic, gamma=cfg.gamma)
+        return ReinforceLoss(actor, critic, gamma=cfg.gamma, **common)
     if cfg.loss == "ppo":
-        loss = PPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff)
+        loss = PPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff, **common)
     elif cfg.loss == "torchrl-ppo":
-        loss = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff)
+        loss = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff, **common)
     elif cfg.loss == "trpo":
-        loss = TRPOLoss(actor, critic, delta=cfg.delta)
+        loss = TRPOLoss(actor, critic, delta=cfg.delta, cg_iters=cfg.cg_iters, **common)
     elif cfg.loss == "npg":
-        loss = NPGLoss(actor, critic, step_size=cfg.delta)
+        loss = NPGLoss(actor, critic, step_size=cfg.delta, cg_iters=cfg.cg_iters, **common)
     else:
         raise SystemExit(f"--loss must be one of {LOSSES}; got {cfg.loss!r}")
     loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=cfg.gae_lambda)
     return loss
+
+
+def make_optimizer(cfg: Config, params) -> torch.optim.Optimizer:
+    """Adam with the fused kernel (one call for all parameters; the per-parameter loop is a third of a small
+    network's update on CPU), falling back to the multi-tensor one where fused is unavailable."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=cfg.lr, eps=cfg.adam_eps, fused=True)
+    except (RuntimeError, ValueError):
+        return torch.optim.Adam(params, lr=cfg.lr, eps=cfg.adam_eps, foreach=True)
 
 
 def evaluate(env, actor, episodes: int, max_steps: int = 1000) -> float:
@@ -131,18 +172,27 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
     cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
     if cfg.loss not in LOSSES:
         raise SystemExit(f"--loss must be one of {LOSSES}; got {cfg.loss!r}")
+    if cfg.policy not in POLICIES:
+        raise SystemExit(f"--policy must be one of {POLICIES}; got {cfg.policy!r}")
+    if cfg.num_envs < 1 or cfg.frames_per_batch % (cfg.num_envs * cfg.workers):
+        raise SystemExit(f"--frames-per-batch ({cfg.frames_per_batch}) must be a multiple of --num-envs x --workers"
+                         f" ({cfg.num_envs} x {cfg.workers})")
     seed_everything(cfg.seed)
     out = Path(cfg.out_dir)
-    env = make_env(cfg.env, cfg.device)
+    env = make_env(cfg.env, cfg.device)  # one copy: shapes and the final evaluation
     env.set_seed(cfg.seed)
-    actor, critic = make_actor_critic(env, cfg.hidden)
+    actor, critic = make_actor_critic(env, cfg.hidden, cfg.policy)
+    if cfg.ortho_init:
+        orthogonal_init_(actor, 0.01), orthogonal_init_(critic, 1.0)
     actor, critic = actor.to(cfg.device), critic.to(cfg.device)
     with torch.no_grad():  # initialise lazy shapes before the loss wraps the modules
         actor(env.reset()), critic(env.reset())
     loss = make_loss(cfg, actor, critic)
     natural = cfg.loss in ("trpo", "npg")
-    params = critic.parameters() if natural else loss.parameters()
-    optim = torch.optim.Adam(params, lr=cfg.lr)
+    optim = make_optimizer(cfg, critic.parameters() if natural else loss.parameters())
+    minibatch_loss = loss.critic_loss if natural else loss
+    if cfg.compile:  # forward and backward of the minibatch loss as generated kernels (a one-off compile first)
+        minibatch_loss = torch.compile(minibatch_loss)
     modules, optims = {"loss": loss}, {"optim": optim}
     frames, curve = 0, ([], [])
     ckpt = out / "checkpoint.pt"
@@ -154,16 +204,16 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
     from torchrl.record.loggers import CSVLogger
 
     logger = CSVLogger(exp_name=cfg.loss, log_dir=str(out))
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     summary = {"frames": frames, "train_return": float("nan")}
     if remaining > 0:
         collector = make_collector(
-            lambda: make_env(cfg.env, cfg.device), actor, frames_per_batch=cfg.frames_per_batch,
+            lambda: make_env(cfg.env, cfg.device, cfg.num_envs), actor, frames_per_batch=cfg.frames_per_batch,
             total_frames=remaining, workers=cfg.workers, device=cfg.device, seed=cfg.seed + frames,
         )
         bar = tqdm(total=cfg.total_frames, initial=frames, desc=f"{prog} [{cfg.loss}]", unit="frames")
         for batch_idx, batch in enumerate(collector):
-            metrics = update(cfg, loss, optim, batch, natural)
+            metrics = update(cfg, loss, optim, batch, natural, minibatch_loss)
             frames += batch.numel()
             done = batch["next", "done"].squeeze(-1)
             if done.any():
@@ -182,8 +232,9 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
         bar.close()
         collector.shutdown()
         save_checkpoint(ckpt, modules=modules, optimizers=optims, frames=frames, extra={"curve": curve})
-    seconds = time.perf_counter() - start
-    summary.update(frames=frames, seconds=seconds, train_return=curve[1][-1] if curve[1] else float("nan"))
+    seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - start_cpu
+    summary.update(frames=frames, seconds=seconds, cpu_seconds=cpu_seconds,
+                   train_return=curve[1][-1] if curve[1] else float("nan"))
     if cfg.eval_episodes:
         summary["eval_return"] = evaluate(env, actor, cfg.eval_episodes)
         logger.log_scalar("eval_return", summary["eval_return"], step=frames)
@@ -194,33 +245,36 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
     return summary
 
 
-def update(cfg: Config, loss, optim, batch, natural: bool) -> dict:
-    """One batch of learning: GAE once, then shuffled minibatch epochs (and one trust-region actor step)."""
-    metrics = {}
-    if cfg.loss != "reinforce":
-        with torch.no_grad():
-            loss.value_estimator(batch)
-    flat = batch.reshape(-1)
+def update(cfg: Config, loss, optim, batch, natural: bool, minibatch_loss=None) -> dict:
+    """One batch of learning: GAE once, then shuffled minibatch epochs (and one trust-region actor step).
+
+    ``minibatch_loss`` (default: ``loss``, or ``loss.critic_loss`` for TRPO/NPG) is called on every minibatch."""
+    params = optim.param_groups[0]["params"]
+
+    def descend(total: torch.Tensor) -> None:
+        optim.zero_grad(set_to_none=True)
+        total.backward()
+        if cfg.max_grad_norm > 0:
+            torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
+        optim.step()
+
     if cfg.loss == "reinforce":  # whole time-ordered batch: the reward-to-go runs along time
         out = loss(batch)
-        optim.zero_grad(set_to_none=True)
-        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
-        torch.nn.utils.clip_grad_norm_(optim.param_groups[0]["params"], cfg.max_grad_norm)
-        optim.step()
+        descend(sum(v for k, v in out.items() if k.startswith("loss_")))
         return {k: float(v.detach()) for k, v in out.items() if v.numel() == 1}
-    if natural:
+    with torch.no_grad():
+        loss.value_estimator(batch)
+    flat = batch.reshape(-1).select(*loss_data_keys(loss), strict=False)  # only what the loss reads
+    metrics = {}
+    if natural:  # one trust-region actor step, then the critic alone (no actor pass per minibatch)
         info = loss.step(flat)
-        metrics.update(kl=float(info["kl"]), accepted=float(info["accepted"]))
-    epochs, mb, n = cfg.epochs, cfg.minibatch_size, flat.numel()
-    for _ in range(epochs):
-        perm = torch.randperm(n, device=flat.device)
-        for i in range(0, n - mb + 1, mb):
-            out = loss(flat[perm[i : i + mb]])
-            total = sum(v for k, v in out.items() if k.startswith("loss_"))
-            optim.zero_grad(set_to_none=True)
-            total.backward()
-            torch.nn.utils.clip_grad_norm_(optim.param_groups[0]["params"], cfg.max_grad_norm)
-            optim.step()
+        metrics.update(kl=float(info["kl"]), accepted=float(info["accepted"]), surrogate=float(info["surrogate"]))
+    forward = minibatch_loss if minibatch_loss is not None else (loss.critic_loss if natural else loss)
+    loss_keys = None
+    for minibatch in epoch_minibatches(flat, cfg.minibatch_size, epochs=cfg.epochs):
+        out = forward(minibatch)
+        loss_keys = loss_keys or [k for k in out.keys() if k.startswith("loss_")]
+        descend(sum(out.get(k) for k in loss_keys))
     for k, v in out.items():
         if v.numel() == 1 and math.isfinite(float(v.detach())):
             metrics[k] = float(v.detach())

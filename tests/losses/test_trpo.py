@@ -259,3 +259,19 @@ def test_functional_and_stateful_parameters_take_the_same_step(builders, cls):
     torch.testing.assert_close(a["kl"], b["kl"])
     for p, q in zip(actor.parameters(), twin.parameters(), strict=True):
         torch.testing.assert_close(p, q)
+
+
+@pytest.mark.parametrize("cls", [TRPOLoss, NPGLoss])
+def test_critic_loss_equals_the_forward_critic_term_and_leaves_the_actor_out(builders, cls):
+    actor = builders["actor"]("normal")
+    td = builders["batch"](actor)
+    loss = cls(actor, builders["critic"](), functional=False)
+    full, critic_only = loss(td), loss.critic_loss(td)
+    assert set(critic_only.keys()) == {"loss_critic", "explained_variance"}
+    torch.testing.assert_close(critic_only["loss_critic"], full["loss_critic"])
+    torch.testing.assert_close(critic_only["explained_variance"], full["explained_variance"])
+    critic_only["loss_critic"].backward()
+    assert all(p.grad is None for p in actor.parameters())
+    assert all(p.grad is not None for p in loss.critic_network.parameters())
+    with pytest.raises(ValueError, match="no critic"):
+        cls(actor).critic_loss(td)

@@ -1,0 +1,245 @@
+"""Policy optimization benchmark (issue 3, section 4): the rlblocks on-policy recipe against stable-baselines3 PPO
+and sb3-contrib TRPO, and our PPOLoss against TorchRL's ClipPPOLoss in the identical loop.
+
+Every run is a fresh subprocess on one torch thread (``OMP_NUM_THREADS=1``, ``torch.set_num_threads(1)``). Per
+seed, all configurations run back to back in a rotating order, so that the load of a shared machine hits them
+alike; ratios are taken per seed (ours / peer) and summarised by their geometric mean.
+
+Same hyper-parameters and networks on both sides (stable-baselines3's ``MlpPolicy``: separate actor and critic
+MLPs [64, 64] with tanh and orthogonal initialisation (gain sqrt 2, policy head 0.01, value head 1), a Gaussian
+policy with a state-independent log-std initialised at 0 whose samples are clipped to the action bounds, one Adam
+with eps 1e-5 for both):
+
+  PPO   batch 1024 (Pendulum) / 2048 (Hopper), 10 epochs of 64-sample minibatches, clip 0.2, GAE lambda 0.95,
+        value loss 0.5 x MSE, no entropy bonus, advantages standardised per minibatch, gradient norm <= 0.5
+  TRPO  same batches, KL radius 0.01, 15 CG iterations, damping 0.1, backtracking 0.8 x 10, advantages
+        standardised; critic: 10 epochs of 128-sample minibatches of MSE, no gradient clipping
+  gamma 0.9 and learning rate 1e-3 on Pendulum-v1 (the rl-zoo settings); 0.99 and 3e-4 (PPO) / 1e-3 (TRPO) on
+  Hopper-v5 (the libraries' defaults)
+
+``envs`` is the number of env copies stepped together: ours always runs ``--envs`` of them in one process
+(``rlblocks.collectors.VectorGymEnv`` under TorchRL's ``Collector``); the peer runs once with one env
+(its usual set-up, the reference of the issue's speed figures) and once with ``--envs`` (``DummyVecEnv``, the
+same data layout as ours). Both sample ``batch / envs`` steps per env per update.
+
+Measured: the return (mean of 10 deterministic evaluation episodes after training, then mean +- std over seeds),
+wall-clock and CPU seconds per 10k frames of the training call (ours: the recipe's loop from building the
+collector to the last update; peers: ``model.learn``).
+
+Usage: ``python bench/policy_gradient.py [--quick] [--frames N] [--seeds 0 1 2] [--tasks pendulum hopper]
+[--envs 8] [--update-results bench/RESULTS.md]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+HEADING = "## Policy optimization (issue 3)"
+BEGIN, END = "<!-- bench/policy_gradient.py output: begin -->", "<!-- bench/policy_gradient.py output: end -->"
+TASKS = {
+    "pendulum": {"env": "Pendulum-v1", "frames": 100_000, "batch": 1024, "gamma": 0.9,
+                 "lr": {"ppo": 1e-3, "trpo": 1e-3}},
+    "hopper": {"env": "Hopper-v5", "frames": 200_000, "batch": 2048, "gamma": 0.99,
+               "lr": {"ppo": 3e-4, "trpo": 1e-3}},
+}
+# (label, library, algorithm, envs: "ours" = --envs, or a number, extra recipe flags)
+CONFIGS = [
+    ("rlblocks PPOLoss", "ours", "ppo", "ours", []),
+    ("rlblocks PPOLoss, --compile true", "ours", "ppo", "ours", ["--compile", "true"]),
+    ("rlblocks loop + TorchRL ClipPPOLoss", "ours", "torchrl-ppo", "ours", []),
+    ("stable-baselines3 PPO", "sb3", "ppo", 1, []),
+    ("stable-baselines3 PPO", "sb3", "ppo", "ours", []),
+    ("rlblocks TRPOLoss", "ours", "trpo", "ours", []),
+    ("sb3-contrib TRPO", "sb3", "trpo", 1, []),
+    ("sb3-contrib TRPO", "sb3", "trpo", "ours", []),
+]
+PEERS = {"ppo": "stable-baselines3 PPO", "torchrl-ppo": "stable-baselines3 PPO", "trpo": "sb3-contrib TRPO"}
+EVAL_EPISODES = 10
+
+
+def run_ours(task: dict, algo: str, seed: int, frames: int, envs: int, eval_episodes: int, extra=()) -> dict:
+    from rlblocks.recipes.policy_gradient import main
+
+    tag = "".join(f"-{str(x).strip('-')}" for x in extra)
+    args = ["--env", task["env"], "--loss", algo, "--total-frames", frames, "--frames-per-batch", task["batch"],
+            "--num-envs", envs, "--gamma", task["gamma"], "--lr", task["lr"]["trpo" if algo == "trpo" else "ppo"],
+            "--gae-lambda", 0.95, "--adam-eps", 1e-5, "--critic-loss", "l2", "--normalize-advantage", "true",
+            "--policy", "normal", "--hidden", 64, "--ortho-init", "true", "--seed", seed,
+            "--eval-episodes", eval_episodes, "--checkpoint-every", 10**9,
+            "--out-dir", f"/tmp/rlblocks-bench/{task['env']}-{algo}{tag}-{seed}"]
+    if algo == "trpo":
+        args += ["--minibatch-size", 128, "--epochs", 10, "--delta", 0.01, "--cg-iters", 15, "--critic-coeff", 1.0,
+                 "--max-grad-norm", 0]
+    else:
+        args += ["--minibatch-size", 64, "--epochs", 10, "--clip-epsilon", 0.2, "--entropy-coeff", 0.0,
+                 "--critic-coeff", 0.5, "--max-grad-norm", 0.5]
+    out = main([str(a) for a in [*args, *extra]])
+    return {"wall": out["seconds"], "cpu": out["cpu_seconds"], "return": out.get("eval_return", math.nan)}
+
+
+def run_sb3(task: dict, algo: str, seed: int, frames: int, envs: int, eval_episodes: int, extra=()) -> dict:
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    venv = make_vec_env(task["env"], n_envs=envs, seed=seed)
+    common = dict(n_steps=task["batch"] // envs, gamma=task["gamma"], gae_lambda=0.95, normalize_advantage=True,
+                  learning_rate=task["lr"][algo], seed=seed, device="cpu", verbose=0)
+    if algo == "ppo":
+        model = PPO("MlpPolicy", venv, batch_size=64, n_epochs=10, clip_range=0.2, ent_coef=0.0, vf_coef=0.5,
+                    max_grad_norm=0.5, **common)
+    else:
+        from sb3_contrib import TRPO
+
+        model = TRPO("MlpPolicy", venv, batch_size=128, n_critic_updates=10, cg_max_steps=15, cg_damping=0.1,
+                     line_search_shrinking_factor=0.8, line_search_max_iter=10, target_kl=0.01, **common)
+    wall, cpu = time.perf_counter(), time.process_time()
+    model.learn(total_timesteps=frames)
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    ret = math.nan
+    if eval_episodes:
+        eval_env = gym.make(task["env"])
+        eval_env.reset(seed=seed + 10_000)
+        ret = float(evaluate_policy(model, eval_env, n_eval_episodes=eval_episodes, deterministic=True)[0])
+    return {"wall": wall, "cpu": cpu, "return": ret}
+
+
+def child(spec: dict) -> None:
+    """One run in this (fresh) process: one thread, warnings off, a JSON line on stdout."""
+    import warnings
+
+    import torch
+
+    warnings.filterwarnings("ignore")
+    torch.set_num_threads(1)
+    run = run_ours if spec["library"] == "ours" else run_sb3
+    result = run(TASKS[spec["task"]], spec["algo"], spec["seed"], spec["frames"], spec["envs"], spec["eval"],
+                 spec["extra"])
+    print("RESULT " + json.dumps(result), flush=True)
+
+
+def launch(spec: dict) -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TQDM_DISABLE="1")
+    proc = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)], capture_output=True, text=True,
+                          env=env)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    if proc.returncode or not lines:
+        raise RuntimeError(f"run {spec} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return json.loads(lines[-1][len("RESULT "):])
+
+
+def fmt(xs: list[float], digits: int = 1) -> str:
+    xs = [x for x in xs if math.isfinite(x)]
+    if not xs:
+        return "n/a"
+    sd = statistics.stdev(xs) if len(xs) > 1 else 0.0
+    return f"{statistics.mean(xs):.{digits}f} +- {sd:.{digits}f}"
+
+
+def geomean(xs: list[float]) -> float:
+    return math.exp(statistics.mean(math.log(x) for x in xs))
+
+
+def ratio(runs: list[dict] | None, ref: list[dict] | None, metric: str) -> str:
+    """Geometric mean over seeds of the paired ratio runs / ref (the two ran back to back)."""
+    if not runs or not ref:
+        return "n/a"
+    return f"{geomean([r[metric] / q[metric] for r, q in zip(runs, ref, strict=True)]):.2f}"
+
+
+def report(results: dict, args) -> str:
+    lines = []
+    for task in args.tasks:
+        frames = args.frames or TASKS[task]["frames"]
+        per10k = 1e4 / frames
+        lines += [f"### {TASKS[task]['env']}, {frames} frames, seeds {args.seeds}, {args.envs} envs for ours", "",
+                  "| algorithm | implementation | envs | return (mean +- std) | wall s / 10k frames | "
+                  "CPU s / 10k frames | wall / peer (1 env) | wall / peer (same envs) | CPU / peer (1 env) | "
+                  "CPU / peer (same envs) |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for label, _, algo, envs, _ in CONFIGS:
+            runs = results.get((task, label, envs))
+            if runs is None:
+                continue
+            peer1, peer_n = (results.get((task, PEERS[algo], e)) for e in (1, "ours"))
+            wall, cpu = fmt([r["wall"] * per10k for r in runs], 2), fmt([r["cpu"] * per10k for r in runs], 2)
+            cells = [ratio(runs, peer, m) for m in ("wall", "cpu") for peer in (peer1, peer_n)]
+            n = args.envs if envs == "ours" else envs
+            lines.append(f"| {'TRPO' if algo == 'trpo' else 'PPO'} | {label} | {n} | {fmt([r['return'] for r in runs])}"
+                         f" | {wall} | {cpu} | " + " | ".join(cells) + " |")
+        ours = results.get((task, "rlblocks PPOLoss", "ours"))
+        clip = results.get((task, "rlblocks loop + TorchRL ClipPPOLoss", "ours"))
+        if ours and clip:
+            lines += ["", "rlblocks PPOLoss / TorchRL ClipPPOLoss in the identical loop: "
+                      f"wall {ratio(ours, clip, 'wall')}, CPU {ratio(ours, clip, 'cpu')}."]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def update_results(path: str, text: str, argv) -> None:
+    """Replace the generated block of ``path`` (between the markers), or append the section; the rest of the file
+    (other sections, notes) is left alone."""
+    doc = open(path).read() if os.path.exists(path) else "# Benchmark results\n"
+    cmd = "python bench/policy_gradient.py " + " ".join(argv)
+    block = f"{BEGIN}\nCommand: `{cmd.strip()}`\n\n{text}\n{END}"
+    if BEGIN in doc and END in doc:
+        doc = doc[: doc.index(BEGIN)] + block + doc[doc.index(END) + len(END):]
+    elif HEADING in doc:
+        at = doc.index(HEADING) + len(HEADING)
+        doc = doc[:at] + "\n\n" + block + doc[at:]
+    else:
+        doc = doc.rstrip("\n") + f"\n\n{HEADING}\n\n{block}\n"
+    with open(path, "w") as f:
+        f.write(doc)
+
+
+def main(argv=None) -> str:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="tiny budgets (4096 frames, one seed, 2 eval episodes)")
+    parser.add_argument("--frames", type=int, default=None, help="frames per run (default: per task, see TASKS)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--tasks", nargs="+", default=["pendulum"], choices=sorted(TASKS))
+    parser.add_argument("--envs", type=int, default=8, help="env copies stepped together (ours; the peer's 2nd run)")
+    parser.add_argument("--skip", nargs="*", default=[], help="labels of CONFIGS to leave out (substring match)")
+    parser.add_argument("--update-results", default=None, help="rewrite this file's policy-optimization block")
+    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.child:
+        child(json.loads(args.child))
+        return ""
+    if args.quick:
+        args.frames, args.seeds = args.frames or 4096, args.seeds[:1]
+    load = [os.getloadavg()[0]]
+    results: dict = {}
+    configs = [c for c in CONFIGS if not any(s in f"{c[0]} envs={c[3]}" for s in args.skip)]
+    for task in args.tasks:
+        frames = args.frames or TASKS[task]["frames"]
+        for i, seed in enumerate(args.seeds):
+            order = configs[i % len(configs):] + configs[: i % len(configs)]  # rotate who goes first
+            for label, lib, algo, envs, extra in order:
+                n = args.envs if envs == "ours" else envs
+                spec = {"task": task, "library": lib, "algo": algo, "seed": seed, "frames": frames, "envs": n,
+                        "eval": 2 if args.quick else EVAL_EPISODES, "extra": extra}
+                res = launch(spec)
+                results.setdefault((task, label, envs), [None] * len(args.seeds))[i] = res
+                load.append(os.getloadavg()[0])
+                print(f"# {task} seed {seed} {label} envs={n}: {json.dumps(res)}", file=sys.stderr, flush=True)
+    text = report(results, args)
+    text += (f"\nOne torch thread per run; load average (1 min) over the runs: min {min(load):.1f}, "
+             f"median {statistics.median(load):.1f}, max {max(load):.1f} on {os.cpu_count()} cores.\n")
+    print(text)
+    if args.update_results:
+        update_results(args.update_results, text, argv)
+    return text
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,183 @@
+"""Lean on-policy data plumbing for CPU loops: an in-process vectorised Gymnasium env and one-gather minibatches.
+
+Where the time of a TorchRL on-policy loop goes on one CPU thread (profiled on Pendulum-v1, see
+``bench/RESULTS.md``): a ``GymEnv`` step with the usual transforms costs about ten raw Gymnasium steps (TensorDict
+and spec bookkeeping per key and per transform), and the collector and the policy module add as much again. All
+of it is paid per *call*, not per environment, so stepping many copies in one call divides it by their number:
+
+* :class:`VectorGymEnv` is a TorchRL ``EnvBase`` over a Gymnasium ``SyncVectorEnv`` (all copies in this process:
+  no worker processes to feed on a small machine), with auto-reset disabled so that TorchRL's own partial resets
+  (``"_reset"``) apply and the true final observation of every episode is kept. It does in NumPy, inside its step,
+  what would otherwise be three transforms: the float32 cast (``DoubleToFloat``), the action clip to the bounds
+  (an inverse ``ClipTransform``: the stored action stays the policy's sample) and the running episode return
+  (``RewardSum``'s ``episode_reward``). It halves the env's share of a collector step.
+* :func:`epoch_minibatches` shuffles a flat batch once per epoch (one gather of the few keys the loss reads) and
+  yields contiguous slices, which are views: no per-minibatch fancy indexing of a many-key TensorDict.
+
+Both are plain TorchRL/TensorDict objects: the env goes into ``torchrl.collectors.Collector`` (or
+``MultiSyncCollector``) and the minibatches into any TorchRL loss.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+__all__ = ["VectorGymEnv", "epoch_minibatches", "loss_data_keys"]
+
+
+class VectorGymEnv(EnvBase):
+    """``num_envs`` copies of the Gymnasium env ``env_id`` stepped together in this process, as a TorchRL env.
+
+    Batch size ``[num_envs]``; keys ``observation`` (float32), ``action``, ``("next", "reward")`` (float32,
+    ``[num_envs, 1]``), ``done`` / ``terminated`` / ``truncated`` (bool, ``[num_envs, 1]``) and ``episode_reward``
+    (the return of the current episode so far, as TorchRL's ``RewardSum`` writes it). Episodes end and restart
+    independently (partial reset through Gymnasium's ``reset_mask``), so a ``Collector`` over it returns
+    ``[num_envs, frames_per_batch / num_envs]`` batches with bootstrapping-safe ``terminated`` / ``truncated``.
+    Seeding with ``set_seed(s)`` seeds copy ``i`` with ``s + i`` (Gymnasium's vector convention).
+
+    Args:
+        env_id: a registered Gymnasium id with a ``Box`` observation space and a ``Box`` or ``Discrete`` action
+            space, e.g. ``"Pendulum-v1"``, ``"Hopper-v5"``, ``"CartPole-v1"`` (other spaces: TorchRL's ``GymEnv``).
+        num_envs: number of copies (>= 1).
+
+    Keyword Args:
+        clip_actions: clip continuous actions to the space's bounds before stepping (default True), as
+            stable-baselines3 does for its Gaussian policies; the action in the data is left as sampled.
+        device: the device of the returned tensors.
+        **make_kwargs: passed to ``gymnasium.make`` for every copy.
+    """
+
+    def __init__(self, env_id: str, num_envs: int = 1, *, clip_actions: bool = True, device="cpu", **make_kwargs):
+        if int(num_envs) != num_envs or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer; got {num_envs}")
+        import gymnasium as gym
+
+        n = int(num_envs)
+        super().__init__(batch_size=torch.Size([n]), device=device)
+        self.env_id = env_id
+        self._env = gym.vector.SyncVectorEnv(
+            [lambda: gym.make(env_id, disable_env_checker=True, **make_kwargs)] * n,
+            autoreset_mode=gym.vector.AutoresetMode.DISABLED,
+        )
+        obs_space, act_space = self._env.single_observation_space, self._env.single_action_space
+        if not isinstance(obs_space, gym.spaces.Box):
+            raise TypeError(f"VectorGymEnv needs a Box observation space; {env_id} has {obs_space}: use GymEnv")
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(n, *obs_space.shape), dtype=torch.float32, device=device),
+            episode_reward=Unbounded(shape=(n, 1), dtype=torch.float32, device=device),
+            shape=(n,), device=device,
+        )  # fmt: skip
+        if isinstance(act_space, gym.spaces.Discrete):
+            self.action_spec = Categorical(int(act_space.n), shape=(n,), dtype=torch.int64, device=device)
+            self._low = self._high = None
+        elif isinstance(act_space, gym.spaces.Box):
+            low = torch.as_tensor(act_space.low, dtype=torch.float32).expand(n, *act_space.shape)
+            high = torch.as_tensor(act_space.high, dtype=torch.float32).expand(n, *act_space.shape)
+            self.action_spec = Bounded(low, high, shape=(n, *act_space.shape), dtype=torch.float32, device=device)
+            self._low, self._high = (act_space.low, act_space.high) if clip_actions else (None, None)
+        else:
+            raise TypeError(f"VectorGymEnv needs a Box or Discrete action space; {env_id} has {act_space}: use GymEnv")
+        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=device)
+        flag = Categorical(2, shape=(n, 1), dtype=torch.bool, device=device)
+        self.done_spec = Composite(
+            done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=(n,), device=device
+        )
+        self._return = np.zeros(n, dtype=np.float32)
+
+    def _out(self, obs, **entries) -> TensorDict:
+        n = self.batch_size[0]
+        data = {
+            "observation": torch.from_numpy(np.asarray(obs, dtype=np.float32)),
+            "episode_reward": torch.from_numpy(self._return.copy()).unsqueeze(-1),
+        }
+        for key, value in entries.items():
+            data[key] = torch.from_numpy(np.asarray(value).reshape(n, 1))
+        td = TensorDict(data, self.batch_size)
+        return td if self.device.type == "cpu" else td.to(self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is None or bool(mask.all()):
+            obs, _ = self._env.reset()
+            self._return[:] = 0.0
+        else:
+            mask = mask.reshape(-1).cpu().numpy()
+            obs, _ = self._env.reset(options={"reset_mask": mask})
+            self._return[mask] = 0.0
+        no = np.zeros(self.batch_size[0], dtype=bool)
+        return self._out(obs, done=no, terminated=no, truncated=no)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action").detach().cpu().numpy()
+        if self._low is not None:
+            action = np.clip(action, self._low, self._high)
+        obs, reward, terminated, truncated, _ = self._env.step(action)
+        self._return += reward.astype(np.float32)
+        return self._out(
+            obs,
+            reward=reward.astype(np.float32),
+            done=terminated | truncated,
+            terminated=terminated,
+            truncated=truncated,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._env.reset(seed=seed)
+        self._return[:] = 0.0
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        self._env.close()
+        super().close(raise_if_closed=raise_if_closed)
+
+
+def loss_data_keys(loss, extra: Sequence[NestedKey] = ()) -> list[NestedKey]:
+    """The root keys a policy-gradient loss reads from a batch whose advantage is already computed: its
+    ``in_keys`` without the ``("next", ...)`` entries (only the value estimator reads those), plus the
+    ``advantage``, ``value_target`` and ``value`` keys of ``loss.tensor_keys`` (ours and TorchRL's) and ``extra``.
+    """
+    keys = [k for k in loss.in_keys if not (isinstance(k, tuple) and k[0] == "next")]
+    tensor_keys = getattr(loss, "tensor_keys", None)
+    for name in ("advantage", "value_target", "value"):
+        key = getattr(tensor_keys, name, None)
+        if key is not None:
+            keys.append(key)
+    return list(dict.fromkeys([*keys, *extra]))
+
+
+def epoch_minibatches(
+    data: TensorDictBase,
+    minibatch_size: int,
+    *,
+    epochs: int = 1,
+    keys: Sequence[NestedKey] | None = None,
+    generator: torch.Generator | None = None,
+) -> Iterator[TensorDictBase]:
+    """Yield ``epochs`` passes of shuffled minibatches of the flat batch ``data`` (batch shape ``[N]``).
+
+    Per epoch: one random permutation, one gather of ``data`` (restricted to ``keys`` that it holds, when
+    given), then ``N // minibatch_size`` contiguous slices of it (views). Every sample appears at most once per
+    epoch; the last ``N % minibatch_size`` samples of the permutation are dropped, as in a for-loop over
+    ``range(0, N - minibatch_size + 1, minibatch_size)``. Drawing the permutation with ``torch.randperm``
+    (from ``generator`` when given) gives the same minibatches as that loop over ``data[perm[i:i + mb]]``.
+    """
+    if data.batch_dims != 1:
+        raise ValueError(f"data must be flat (batch shape [N]); got {tuple(data.batch_size)}: use data.reshape(-1)")
+    n = data.shape[0]
+    if int(minibatch_size) != minibatch_size or not 1 <= minibatch_size <= n:
+        raise ValueError(f"minibatch_size must be an integer in [1, {n}] (the batch size); got {minibatch_size}")
+    if keys is not None:
+        present = set(data.keys(include_nested=True))
+        data = data.select(*[k for k in keys if k in present])
+    mb = int(minibatch_size)
+    for _ in range(int(epochs)):
+        perm = torch.randperm(n, device=data.device, generator=generator)
+        shuffled = data[perm]
+        for start in range(0, n - mb + 1, mb):
+            yield shuffled[start : start + mb]

@@ -1,0 +1,134 @@
+"""The machinery TRPO and NPG share: one batch's surrogate / KL closures, validation, and the critic forward.
+
+See :mod:`rlblocks.losses.trpo` (Schulman et al. 2015) and :mod:`rlblocks.losses.npg` (Kakade 2001).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from ._base import PolicyGradientLossBase, _sum_to
+from .functional import kl_divergence, likelihood_ratio, standardize
+from .natural_gradient import ParameterSnapshot, natural_gradient_direction
+
+
+class _NaturalGradientProblem:
+    """One batch's closures: the surrogate ``L(theta)``, the mean ``KL(pi_old || pi_theta)`` and the parameters."""
+
+    def __init__(self, loss: PolicyGradientLossBase, td: TensorDictBase, kl_samples: int) -> None:
+        self.loss, self.td, self.kl_samples = loss, td, kl_samples
+        with torch.no_grad():
+            advantage = loss._advantage(td)
+            if loss.normalize_advantage and advantage.numel() > 1:
+                advantage = standardize(advantage)
+        self.advantage = advantage.detach()
+        self.old_log_prob = loss._old_log_prob(td)
+        params = loss._actor_parameters()
+        if not params:
+            raise ValueError("the actor has no trainable parameters to update")
+        self.snapshot = ParameterSnapshot(params)
+        source = loss.actor_network_params if loss.functional else TensorDict.from_module(loss.actor_network)
+        old_params = source.detach().clone()  # a copy: the old policy must not move with the in-place steps
+        with torch.no_grad(), old_params.to_module(loss.actor_network, preserve_module_state=False):
+            self.old_dist = loss.actor_network.get_dist(td)
+        self._samples = None
+
+    def surrogate(self) -> torch.Tensor:
+        ratio = likelihood_ratio(self.loss._log_prob(self.loss._dist(self.td), self.td), self.old_log_prob)
+        return self.loss._reduce_loss(ratio * self.advantage, self.td, reduction="mean")
+
+    def mean_kl(self) -> torch.Tensor:
+        new = self.loss._dist(self.td)
+        if self._samples is None:
+            try:
+                kl = kl_divergence(self.old_dist, new, method="analytic")
+            except NotImplementedError:  # sample once, so that the KL is a deterministic function of theta
+                with torch.no_grad():
+                    self._samples = self.old_dist.sample((self.kl_samples,))
+        if self._samples is not None:
+            kl = kl_divergence(self.old_dist, new, method="sample", samples=self._samples)
+        kl = _sum_to(kl, self.td.batch_size, "KL").unsqueeze(-1)
+        return self.loss._reduce_loss(kl, self.td, reduction="mean")
+
+    def direction(self):
+        loss = self.loss
+        return natural_gradient_direction(
+            self.surrogate, self.mean_kl, self.snapshot.params,
+            damping=loss.damping, cg_iters=loss.cg_iters, cg_residual_tol=loss.cg_residual_tol,
+        )  # fmt: skip
+
+    @torch.no_grad()
+    def evaluate(self, step: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Move to ``theta_0 + step`` and return ``(L(theta), mean KL)`` there."""
+        self.snapshot.move(step)
+        return self.surrogate(), self.mean_kl()
+
+
+def _validate(
+    delta_name: str, delta: float, damping: float, cg_iters: int, cg_residual_tol: float, kl_samples: int
+) -> None:
+    """The hyper-parameters TRPO and NPG share, with errors that name the paper's defaults."""
+    if not delta > 0:
+        raise ValueError(f"{delta_name} must be > 0 (the paper uses 0.01); got {delta}")
+    if damping < 0:
+        raise ValueError(f"damping must be >= 0 (TRPO's code uses 0.1); got {damping}")
+    if int(cg_iters) != cg_iters or cg_iters < 1:
+        raise ValueError(f"cg_iters must be a positive integer (the paper uses 10); got {cg_iters}")
+    if cg_residual_tol < 0:
+        raise ValueError(f"cg_residual_tol must be >= 0; got {cg_residual_tol}")
+    if kl_samples < 1:
+        raise ValueError(f"kl_samples must be >= 1; got {kl_samples}")
+
+
+def _forward(loss: PolicyGradientLossBase, tensordict: TensorDictBase, actor: bool = True) -> TensorDict:
+    """The critic loss (with grad) and, with ``actor``, the detached surrogate / KL / entropy diagnostics."""
+    td = tensordict.clone(False)
+    if not actor:
+        if loss.critic_network is None:
+            raise ValueError(f"{type(loss).__name__} has no critic: pass critic_network to train one")
+        loss_critic, info = loss._critic_loss(td)
+        return TensorDict({"loss_critic": loss._reduce(loss_critic, td), **info}, batch_size=[])
+    advantage = loss._advantage(td).detach()
+    if loss.normalize_advantage and advantage.numel() > 1:
+        advantage = standardize(advantage)
+    out = {}
+    with torch.no_grad():
+        old_log_prob = loss._old_log_prob(td)
+        dist = loss._dist(td)
+        log_prob = loss._log_prob(dist, td)
+        out["surrogate"] = loss._reduce_loss(likelihood_ratio(log_prob, old_log_prob) * advantage, td, reduction="mean")
+        out["kl_approx"] = (old_log_prob - log_prob).mean()
+        out["entropy"] = loss._entropy(dist, td).mean()
+    if loss.critic_network is not None:
+        loss_critic, info = loss._critic_loss(td)
+        out["loss_critic"] = loss._reduce(loss_critic, td)
+        out["explained_variance"] = info["explained_variance"]
+    return TensorDict(out, batch_size=[])
+
+
+_DOC_COMMON = """
+    Args:
+        actor_network: a probabilistic actor (Categorical, Normal, TanhNormal, ...), ideally not sharing
+            parameters with the critic.
+        critic_network: a state-value module (optional if the data carries advantage and value target).
+
+    Keyword Args:
+        damping: Tikhonov damping of the Fisher matrix in CG (TRPO's code: 0.1).
+        cg_iters: conjugate-gradient iterations (paper: 10); cg_residual_tol: stop when ``r^T r`` is below it.
+        critic_coeff, loss_critic_type ("l2": least squares, as the paper's value fit), normalize_advantage
+            (default False), functional (default True), reduction ("mean").
+        kl_samples: samples per state for the Monte Carlo KL when the policy has no closed form.
+"""
+
+
+def _out_keys(loss: PolicyGradientLossBase) -> list[str]:
+    keys = ["surrogate", "kl_approx", "entropy"]
+    return keys + (["loss_critic", "explained_variance"] if loss.critic_network is not None else [])
+
+
+def _critic_loss(loss: PolicyGradientLossBase, tensordict: TensorDictBase) -> TensorDict:
+    """``loss_critic`` and ``explained_variance`` only, without the actor's forward pass that ``forward`` spends
+    on its diagnostics: for the critic's minibatch steps (the value target must be in the data, e.g. from the
+    value estimator run once on the batch)."""
+    return _forward(loss, tensordict, actor=False)
