@@ -62,7 +62,9 @@ def collection_variants():
         ("GymWrapper(SyncVectorEnv x 8) + ClipTransform(inv), RewardSum; Normal",
          lambda: transformed(gym_env(8), clip(), RewardSum()), "normal"),
         ("VectorGymEnv x 8 (clip, return, cast in NumPy); Normal", lambda: VectorGymEnv("Pendulum-v1", 8), "normal"),
-        ("VectorGymEnv x 16; Normal", lambda: VectorGymEnv("Pendulum-v1", 16), "normal"),
+        ("VectorGymEnv x 8; Normal through GaussianSampler (= now)", lambda: VectorGymEnv("Pendulum-v1", 8),
+         "sampler"),
+        ("VectorGymEnv x 16; Normal through GaussianSampler", lambda: VectorGymEnv("Pendulum-v1", 16), "sampler"),
     ]
 
 
@@ -72,10 +74,11 @@ def time_collection(make, policy, batches: int = 3) -> float:
     import rlblocks.recipes.policy_gradient as pg
 
     single = pg.make_env("Pendulum-v1")
-    actor, _ = pg.make_actor_critic(single, 64, policy)
+    actor, _ = pg.make_actor_critic(single, 64, "normal" if policy == "sampler" else policy)
     with torch.no_grad():
         actor(single.reset())
-    collector = Collector(make(), actor, frames_per_batch=1024, total_frames=-1, device="cpu")
+    collector = Collector(make(), pg.collection_policy(actor) if policy == "sampler" else actor, frames_per_batch=1024,
+                          total_frames=-1, device="cpu")
     it = iter(collector)
     next(it)
     t = time.process_time()

@@ -2,6 +2,7 @@
 
 from .bandits import UCB1, BanditAgent, EpsilonGreedy
 from .controllers import LinearFeedbackPolicy, MPCPolicy
+from .gaussian_sampler import GaussianSampler
 from .linucb import LinUCB, sherman_morrison
 from .tabular import TabularPolicy
 from .thompson import ThompsonSampling, sample_beta, sample_gamma
@@ -9,6 +10,7 @@ from .thompson import ThompsonSampling, sample_beta, sample_gamma
 __all__ = [
     "BanditAgent",
     "EpsilonGreedy",
+    "GaussianSampler",
     "LinUCB",
     "LinearFeedbackPolicy",
     "MPCPolicy",

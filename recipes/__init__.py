@@ -7,6 +7,8 @@ registry maps the command-line name to the module, a one-line description and th
 
 _PG = "rlblocks.recipes.policy_gradient"
 _HOPPER = {"env": "Hopper-v5", "total_frames": 200_000, "frames_per_batch": 2048, "gamma": 0.99, "lr": 3e-4}
+# sb3-contrib TRPO's critic set-up: 10 epochs of 128-sample MSE steps, no gradient clipping, 15 CG iterations
+_TRPO = {"loss": "trpo", "minibatch_size": 128, "critic_coeff": 1.0, "max_grad_norm": 0.0, "cg_iters": 15}
 
 RECIPES: dict[str, tuple[str, str, dict]] = {
     "gridworld-planning": (
@@ -22,8 +24,8 @@ RECIPES: dict[str, tuple[str, str, dict]] = {
     ),
     "ppo-pendulum": (_PG, "PPO (clip) on Pendulum-v1; --loss torchrl-ppo runs TorchRL's ClipPPOLoss instead.",
                      {"loss": "ppo"}),
-    "trpo-pendulum": (_PG, "TRPO (CG natural gradient + KL line search) on Pendulum-v1.", {"loss": "trpo"}),
-    "npg-pendulum": (_PG, "Natural policy gradient (normalised step) on Pendulum-v1.", {"loss": "npg"}),
+    "trpo-pendulum": (_PG, "TRPO (CG natural gradient + KL line search) on Pendulum-v1.", _TRPO),
+    "npg-pendulum": (_PG, "Natural policy gradient (normalised step) on Pendulum-v1.", {**_TRPO, "loss": "npg"}),
     "bc-fetchreach": (
         "rlblocks.recipes.bc_fetchreach",
         "Behavioural cloning from LeRobot demonstrations, then the success rate on FetchReach-v4.",
@@ -61,7 +63,7 @@ RECIPES: dict[str, tuple[str, str, dict]] = {
         {},
     ),
     "ppo-hopper": (_PG, "PPO (clip) on MuJoCo Hopper-v5.", {"loss": "ppo", **_HOPPER}),
-    "trpo-hopper": (_PG, "TRPO on MuJoCo Hopper-v5.", {"loss": "trpo", **_HOPPER}),
+    "trpo-hopper": (_PG, "TRPO on MuJoCo Hopper-v5.", {**_TRPO, **_HOPPER, "lr": 1e-3}),
 }
 
 __all__ = ["RECIPES"]

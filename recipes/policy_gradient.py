@@ -7,7 +7,9 @@ runs TorchRL's ``ClipPPOLoss`` in the identical loop. Collects with ``torchrl.co
 process, computes GAE once per batch with TorchRL's estimator, shuffles minibatches with one gather per epoch,
 logs to CSV, checkpoints (``--resume``), and plots the learning curve. The continuous-action policy is by default
 stable-baselines3's: a Gaussian with a state-independent log-std whose samples the env clips to the action
-bounds (``--policy tanh-normal`` for TorchRL's TanhNormal instead).
+bounds (``--policy tanh-normal`` for TorchRL's TanhNormal instead); the collector samples it through
+``rlblocks.modules.GaussianSampler`` (the actor's parameters, without the distribution object per step). The
+defaults are stable-baselines3's (orthogonal init, Adam eps 1e-5, standardised advantages, 0.5 x MSE critic).
 
     rlblocks run ppo-pendulum --total-frames 100000 --seed 0
 """
@@ -51,13 +53,13 @@ class Config:
     entropy_coeff: float = field(default=0.0, metadata={"help": "PPO entropy bonus"})
     delta: float = field(default=0.01, metadata={"help": "TRPO KL radius / NPG step size"})
     max_grad_norm: float = field(default=0.5, metadata={"help": "gradient clipping of Adam steps (<= 0: off)"})
-    adam_eps: float = field(default=1e-8, metadata={"help": "Adam epsilon (stable-baselines3 uses 1e-5)"})
-    critic_coeff: float = field(default=1.0, metadata={"help": "weight of the critic loss"})
-    critic_loss: str = field(default="smooth_l1", metadata={"help": "critic loss: smooth_l1, l2 or l1"})
-    normalize_advantage: bool = field(default=False, metadata={"help": "standardise advantages per minibatch"})
+    adam_eps: float = field(default=1e-5, metadata={"help": "Adam epsilon (stable-baselines3's 1e-5)"})
+    critic_coeff: float = field(default=0.5, metadata={"help": "weight of the critic loss"})
+    critic_loss: str = field(default="l2", metadata={"help": "critic loss: l2, smooth_l1 or l1"})
+    normalize_advantage: bool = field(default=True, metadata={"help": "standardise advantages per minibatch"})
     cg_iters: int = field(default=10, metadata={"help": "conjugate-gradient iterations (TRPO/NPG)"})
     hidden: int = field(default=64, metadata={"help": "width of the two hidden layers (actor and critic)"})
-    ortho_init: bool = field(default=False, metadata={"help": "orthogonal init, gain sqrt(2); heads 0.01 / 1 (SB3)"})
+    ortho_init: bool = field(default=True, metadata={"help": "orthogonal init, gain sqrt(2); heads 0.01 / 1 (SB3)"})
     policy: str = field(default="normal", metadata={"help": f"continuous-action policy, one of {POLICIES}"})
     num_envs: int = field(default=8, metadata={"help": "env copies stepped together per collector process"})
     compile: bool = field(default=False, metadata={"help": "torch.compile the minibatch loss (pays on long runs)"})
@@ -121,6 +123,17 @@ def orthogonal_init_(module: torch.nn.Module, head_gain: float) -> None:
     for i, layer in enumerate(layers):
         torch.nn.init.orthogonal_(layer.weight, gain=head_gain if i == len(layers) - 1 else math.sqrt(2))
         torch.nn.init.zeros_(layer.bias)
+
+
+def collection_policy(actor):
+    """The collector's policy: the lean :class:`~rlblocks.modules.GaussianSampler` over the actor's own parameters
+    for the diagonal Gaussian (same samples' law, half the per-step cost), else the actor itself."""
+    from rlblocks.modules import GaussianSampler
+
+    try:
+        return GaussianSampler(actor)
+    except TypeError:
+        return actor
 
 
 def make_loss(cfg: Config, actor, critic):
@@ -208,7 +221,8 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
     summary = {"frames": frames, "train_return": float("nan")}
     if remaining > 0:
         collector = make_collector(
-            lambda: make_env(cfg.env, cfg.device, cfg.num_envs), actor, frames_per_batch=cfg.frames_per_batch,
+            lambda: make_env(cfg.env, cfg.device, cfg.num_envs), collection_policy(actor),
+            frames_per_batch=cfg.frames_per_batch,
             total_frames=remaining, workers=cfg.workers, device=cfg.device, seed=cfg.seed + frames,
         )
         bar = tqdm(total=cfg.total_frames, initial=frames, desc=f"{prog} [{cfg.loss}]", unit="frames")
