@@ -57,6 +57,7 @@ CONFIGS = [
     ("stable-baselines3 PPO", "sb3", "ppo", 1, []),
     ("stable-baselines3 PPO", "sb3", "ppo", "ours", []),
     ("rlblocks TRPOLoss", "ours", "trpo", "ours", []),
+    ("rlblocks TRPOLoss, --compile true", "ours", "trpo", "ours", ["--compile", "true"]),
     ("sb3-contrib TRPO", "sb3", "trpo", 1, []),
     ("sb3-contrib TRPO", "sb3", "trpo", "ours", []),
 ]

@@ -64,6 +64,8 @@ class Config:
     num_envs: int = field(default=8, metadata={"help": "env copies stepped together per collector process"})
     compile: bool = field(default=False, metadata={"help": "torch.compile the minibatch loss (pays on long runs)"})
     workers: int = field(default=1, metadata={"help": "collector processes (MultiSyncCollector when > 1)"})
+    threads: int = field(default=1, metadata={"help": "torch intra-op threads (0: torch's default); a 64-wide MLP "
+                                              "on CPU runs fastest on one, several threads thrash on a loaded box"})
     seed: int = field(default=0, metadata={"help": "random seed"})
     device: str = field(default="cpu", metadata={"help": "torch device"})
     eval_episodes: int = field(default=5, metadata={"help": "deterministic episodes at the end"})
@@ -190,6 +192,8 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
     if cfg.num_envs < 1 or cfg.frames_per_batch % (cfg.num_envs * cfg.workers):
         raise SystemExit(f"--frames-per-batch ({cfg.frames_per_batch}) must be a multiple of --num-envs x --workers"
                          f" ({cfg.num_envs} x {cfg.workers})")
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
     out = Path(cfg.out_dir)
     env = make_env(cfg.env, cfg.device)  # one copy: shapes and the final evaluation
