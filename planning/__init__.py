@@ -46,7 +46,20 @@ from .regret import DirectSampler, run_episodic
 from .soft import soft_bellman_optimality, soft_value_iteration, state_action_visitation
 from .tabular import TabularMDP
 
+_MODEL_ENV = ("ModelEnv", "cem_planner", "pendulum_observation", "pendulum_state")
+
+
+def __getattr__(name: str):
+    """The TorchRL model-based env and CEM planner load ``torchrl.envs`` on first use, not on ``import planning``."""
+    if name in _MODEL_ENV:
+        from . import model_env
+
+        return getattr(model_env, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 __all__ = [
+    *_MODEL_ENV,
     "DirectSampler",
     "DynamicsModel",
     "EpisodicLearner",

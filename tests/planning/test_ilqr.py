@@ -144,3 +144,56 @@ def test_pendulum_swings_up_for_every_batch_element():
     assert (res["u"].abs() <= 2.0).all()
     assert (angle[:, -20:].abs() < 0.05).all() and (res["x"][:, -1, 1].abs() < 0.1).all()  # upright, at rest
     assert (angle[:, 0].abs() > 2.8).all()
+
+
+def cartpole_swing_up(x0, *, max_iters):
+    """iLQR on the cart-pole swing-up of envs.control over 2 s (T = 100, tau = 0.02), force limits +-10 N.
+
+    Settings that converge: a light running cost (the default weights / 10 on the state, 0.01 on the force) and a
+    heavy terminal cost ``cartpole_cost(x_T, 0)`` with weights 100 that asks for the cart upright and at rest at the
+    origin. (With the default weights as the running cost, with or without a terminal cost of 100 times them,
+    iLQR stalls in local minima: over T = 150, after 300 iterations half of six carts still swing.)
+    Exactly hanging at rest is a stationary point of the cost for zero force (every gradient vanishes there by
+    symmetry), so the starts are perturbed.
+    """
+    def cost(x, u):
+        return cartpole_cost(x, u, weights=(0.1, 0.01, 1.0, 0.01), action_weight=0.01)
+
+    def final_cost(x):
+        return cartpole_cost(x, torch.zeros_like(x[..., :1]), weights=(100.0, 100.0, 100.0, 100.0), action_weight=0.0)
+
+    return ilqr(cartpole_dynamics, cost, x0, torch.zeros(100, 1, **F64), final_cost=final_cost, u_min=-10.0,
+                u_max=10.0, max_iters=max_iters, vectorized=True)
+
+
+def hanging_cartpoles(batch):
+    s = torch.linspace(-1, 1, batch, **F64)
+    return torch.stack([0.5 * s, torch.zeros(batch, **F64), math.pi + 0.2 * s, -0.2 * s], -1)
+
+
+def test_cartpole_ilqr_decreases_the_cost_at_every_iteration():
+    x0 = hanging_cartpoles(4)
+    res = cartpole_swing_up(x0, max_iters=8)
+    assert (res["iterations"] == 8).all()  # every iteration found a decreasing step
+    assert (res["costs"].diff(dim=-1) < 0).all(), res["costs"]
+    assert (res["cost"] < 0.9 * res["costs"][:, 0]).all(), res["costs"]
+    assert (res["u"].abs() <= 10.0).all()
+    x = x0  # the returned trajectory is the rollout of the returned controls
+    for t in range(100):
+        torch.testing.assert_close(res["x"][:, t], x, atol=1e-10, rtol=0)
+        x = cartpole_dynamics(x, res["u"][:, t])
+
+
+@pytest.mark.slow
+def test_cartpole_swings_up_and_comes_to_rest_for_every_batch_element():
+    x0 = hanging_cartpoles(6)
+    res = cartpole_swing_up(x0, max_iters=100)
+    assert res["converged"].all(), res["iterations"]
+    assert (res["u"].abs() <= 10.0).all()
+    xT = res["x"][:, -1]
+    assert (angle_normalize(res["x"][:, 0, 2]).abs() > 2.9).all()  # started hanging
+    assert (angle_normalize(xT[:, 2]).abs() < 0.05).all(), xT  # upright (modulo full turns)
+    assert (xT[:, [1, 3]].abs() < 0.05).all() and (xT[:, 0].abs() < 0.1).all(), xT  # at rest near the origin
+    assert (angle_normalize(res["x"][:, -10:, 2]).abs() < 0.1).all()  # and already there 10 steps before the end
+    # the pole cannot swing up with the cart standing still: the cart moves on the way
+    assert (res["x"][:, :, 1].abs().amax(-1) > 0.5).all()
