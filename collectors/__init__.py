@@ -3,9 +3,11 @@
 from .bandit_loop import run_bandit
 from .dagger import ExpertRelabel, expert_action
 from .fast_rollout import VectorGymEnv, epoch_minibatches, loss_data_keys
+from .learned_reward import LearnedReward
 
 __all__ = [
     "ExpertRelabel",
+    "LearnedReward",
     "VectorGymEnv",
     "epoch_minibatches",
     "expert_action",

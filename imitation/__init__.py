@@ -20,8 +20,29 @@ from .maxent_irl import (
     maxent_irl,
     maxent_irl_objective,
 )
+from .maxent_irl_continuous import discounted_returns, feature_expectations, maxent_irl_continuous, ppo_update
+from .maxent_irl_features import (
+    LinearReward,
+    QuadraticFeatures,
+    RBFFeatures,
+    StateActionFeatures,
+    discounted_episode_sums,
+    episode_index,
+    maxent_irl_loss,
+)
 
 __all__ = [
+    "LinearReward",
+    "QuadraticFeatures",
+    "RBFFeatures",
+    "StateActionFeatures",
+    "discounted_episode_sums",
+    "discounted_returns",
+    "episode_index",
+    "feature_expectations",
+    "maxent_irl_continuous",
+    "maxent_irl_loss",
+    "ppo_update",
     "BCLoss",
     "FetchReachController",
     "LeRobotFormatError",

@@ -41,6 +41,11 @@ RECIPES: dict[str, tuple[str, str, dict]] = {
         "Tabular MaxEnt IRL on the 4x7 cliff world; true vs recovered reward heatmaps (PNG).",
         {},
     ),
+    "maxent-irl-pointmaze": (
+        "rlblocks.recipes.maxent_irl_pointmaze",
+        "Continuous MaxEnt IRL from LeRobot demos on PointMaze (U-maze): learned reward map, success vs expert (PNG).",
+        {},
+    ),
     "record": (
         "rlblocks.recipes.record",
         "Roll a scripted expert out on FetchReach / PointMaze and write a LeRobot v3.0 dataset.",

@@ -29,16 +29,17 @@ def make_collector(
     workers: int = 1,
     device: str | torch.device = "cpu",
     seed: int | None = None,
+    **collector_kwargs,
 ):
     """The one place a recipe builds its collector: ``torchrl.collectors.Collector`` in this process when
     ``workers <= 1``, ``MultiSyncCollector`` over ``workers`` processes otherwise (each worker's env is built
-    by ``make_env``; batches are the same size either way). For several machines swap in TorchRL's
-    distributed collectors here."""
+    by ``make_env``; batches are the same size either way). ``collector_kwargs`` (e.g. ``reset_at_each_iter``)
+    go to either. For several machines swap in TorchRL's distributed collectors here."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1; got {workers}")
     from torchrl.collectors import Collector, MultiSyncCollector
 
-    common = dict(frames_per_batch=frames_per_batch, total_frames=total_frames, device=device)
+    common = dict(frames_per_batch=frames_per_batch, total_frames=total_frames, device=device, **collector_kwargs)
     if workers == 1:
         collector = Collector(make_env(), policy, **common)
     else:

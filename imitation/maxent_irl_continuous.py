@@ -1,0 +1,227 @@
+"""Sample-based MaxEnt IRL on continuous tasks: demonstrations from a replay buffer, policy samples from a Collector.
+
+The expert is modelled as MaxEnt-optimal for an unknown reward ``r_theta(s, a)`` (Ziebart et al. 2008, "Maximum
+Entropy Inverse Reinforcement Learning"): ``p_theta(tau) ∝ p_dyn(tau) exp(sum_t gamma^t r_theta(s_t, a_t))``.
+The log-likelihood of the demonstrations ascends along
+
+    dL/dtheta = E_E[sum_t gamma^t d r_theta(s_t, a_t)/dtheta] - E_{p_theta}[sum_t gamma^t d r_theta(s_t, a_t)/dtheta]
+              = mu_E - mu_theta      (linear reward r_theta = theta^T phi(s, a); mu = E[sum_t gamma^t phi(s_t, a_t)])
+
+In continuous spaces the second expectation is estimated from samples of a policy trained on the current reward,
+as in guided cost learning (Finn, Levine & Abbeel 2016, "Guided Cost Learning", eq. 3: importance weights
+``exp(R_theta(tau)) / q(tau)``, uniform when the policy is the reward's MaxEnt policy). :func:`maxent_irl_continuous`
+alternates the two steps (Finn et al.'s Algorithm 1 with a model-free policy optimiser instead of guided policy
+search):
+
+1. inner loop, ``policy_steps`` times: collect a batch of whole episodes with the Collector, whose env carries a
+   :class:`rlblocks.collectors.learned_reward.LearnedReward` transform writing ``r_theta`` as the reward, and
+   improve the policy on it (e.g. :func:`ppo_update` around :class:`rlblocks.losses.PPOLoss`; its entropy bonus
+   makes the policy approximately the MaxEnt-optimal one);
+2. outer step: ``theta <- theta + lr (mu_E - mu_pi)`` (Adam on the loss :func:`maxent_irl_loss`, optional L2
+   weight decay), with ``mu_E`` from the demonstrations and ``mu_pi`` from the last batch.
+
+The pure math (episode sums, feature maps, the loss) lives in :mod:`rlblocks.imitation.maxent_irl_features`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torch import Tensor, nn
+
+from .maxent_irl_features import discounted_episode_sums, episode_index, maxent_irl_loss
+
+__all__ = ["as_episode_rows", "discounted_returns", "feature_expectations", "maxent_irl_continuous", "ppo_update"]
+
+
+def as_episode_rows(data, *, done_key: NestedKey = ("next", "done"), episode_key: NestedKey = "episode"
+                    ) -> tuple[TensorDictBase, Tensor]:
+    """Demonstrations or collector data as time-ordered rows ``[R, T]`` and their episode ends ``done [R, T]``.
+
+    ``data`` is a TensorDict ``[N]`` (frames in time order, e.g. a LeRobot buffer's ``rb[:]``) or ``[R, T]`` (a
+    Collector batch with ``reset_at_each_iter=True``: every row starts at a reset), or a TorchRL replay buffer (its
+    storage in order). An episode ends after ``done_key`` or where ``episode_key`` (if present) changes.
+    """
+    if hasattr(data, "storage") and hasattr(data, "__len__") and not isinstance(data, TensorDictBase):
+        data = data.storage[: len(data)]
+    if not isinstance(data, TensorDictBase):
+        raise TypeError(f"demonstrations must be a TensorDict or a TorchRL replay buffer; got {type(data).__name__}")
+    if data.batch_dims not in (1, 2):
+        raise ValueError(f"data needs batch [N] or [R, T]; got {tuple(data.batch_size)}")
+    rows = data.unsqueeze(0) if data.batch_dims == 1 else data
+    done = rows.get(done_key, None)
+    if done is None:
+        raise KeyError(f"the data has no {done_key!r}: episodes cannot be told apart (set done_key=)")
+    done = done.reshape(*rows.batch_size, -1)[..., 0].bool()
+    ep = rows.get(episode_key, None) if episode_key is not None else None
+    if ep is not None:
+        ep = ep.reshape(*rows.batch_size, -1)[..., 0]
+        done = done.clone()
+        done[:, :-1] |= ep[:, 1:] != ep[:, :-1]
+    return rows, done
+
+
+def _call(fn: Callable, rows: TensorDictBase, obs_key: NestedKey, act_key: NestedKey) -> Tensor:
+    action = rows.get(act_key, None)
+    return fn(rows.get(obs_key)) if action is None else fn(rows.get(obs_key), action)
+
+
+def feature_expectations(data, features: Callable, *, gamma: float, observation_key: NestedKey = "observation",
+                         action_key: NestedKey = "action", done_key: NestedKey = ("next", "done")) -> Tensor:
+    """``mu = (1/n) sum_episodes sum_t gamma^t phi(s_t, a_t)`` over the episodes of ``data``: ``[F]``.
+
+    ``features(observation, action) -> [..., F]``; ``data`` as in :func:`as_episode_rows`.
+    """
+    rows, done = as_episode_rows(data, done_key=done_key)
+    phi = _call(features, rows, observation_key, action_key)
+    return discounted_episode_sums(phi, done, gamma).mean(0)
+
+
+def discounted_returns(data, reward_fn: Callable, *, gamma: float, observation_key: NestedKey = "observation",
+                       action_key: NestedKey = "action", done_key: NestedKey = ("next", "done")) -> Tensor:
+    """``R_theta(tau) = sum_t gamma^t r_theta(s_t, a_t)`` for each episode of ``data``: ``[n]``, differentiable."""
+    rows, done = as_episode_rows(data, done_key=done_key)
+    r = _call(reward_fn, rows, observation_key, action_key)
+    r = r.squeeze(-1) if r.dim() == 3 and r.shape[-1] == 1 else r
+    if r.shape != done.shape:
+        raise ValueError(f"reward_fn must return [..., ] or [..., 1] per step; got {tuple(r.shape)}")
+    return discounted_episode_sums(r.unsqueeze(-1), done, gamma).squeeze(-1)
+
+
+def ppo_update(loss_module: nn.Module, optimizer: torch.optim.Optimizer, *, epochs: int = 10,
+               minibatch_size: int = 64, max_grad_norm: float | None = 0.5) -> Callable[[TensorDictBase], dict]:
+    """The inner policy-optimisation step: GAE once per batch, then ``epochs`` passes of shuffled minibatches.
+
+    ``loss_module`` is one of our losses (e.g. :class:`rlblocks.losses.PPOLoss` with a value estimator made by
+    ``make_value_estimator``) or TorchRL's; every ``loss_*`` entry is summed and descended. Returns
+    ``update(batch) -> {name: float}`` (the last minibatch's scalar outputs).
+    """
+    if epochs < 1 or minibatch_size < 1:
+        raise ValueError(f"epochs and minibatch_size must be >= 1; got {epochs}, {minibatch_size}")
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+
+    def update(batch: TensorDictBase) -> dict:
+        with torch.no_grad():
+            loss_module.value_estimator(batch)
+        flat = batch.reshape(-1)
+        out = {}
+        for _ in range(epochs):
+            for idx in torch.randperm(flat.shape[0], device=flat.device).split(minibatch_size):
+                out = loss_module(flat[idx])
+                total = sum(v for k, v in out.items() if k.startswith("loss_"))
+                optimizer.zero_grad(set_to_none=True)
+                total.backward()
+                if max_grad_norm:
+                    torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
+                optimizer.step()
+        return {k: float(v.detach()) for k, v in out.items() if v.numel() == 1}
+
+    return update
+
+
+def _episode_stat(rows: TensorDictBase, done: Tensor, key: NestedKey, how: str) -> float:
+    x = rows.get(key).reshape(*done.shape, -1)[..., 0]
+    if how == "sum":
+        return float(discounted_episode_sums(x.unsqueeze(-1).float(), done, 1.0).mean())
+    episode, _, n = episode_index(done)
+    end = done.clone()
+    end[:, -1] = True
+    last = torch.zeros(n, dtype=torch.float32, device=x.device)
+    return float(last.index_put_((episode[end],), x[end].float()).mean())
+
+
+def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, policy_update: Callable, *,
+                          gamma: float = 0.99, iterations: int = 50, policy_steps: int = 1,
+                          reward_optimizer: torch.optim.Optimizer | None = None, lr: float = 0.05,
+                          weight_decay: float = 0.0, features: Callable | None = None,
+                          importance_weights: bool = False, observation_key: NestedKey = "observation",
+                          action_key: NestedKey = "action", done_key: NestedKey = ("next", "done"),
+                          log_prob_key: NestedKey = "action_log_prob", true_reward_key: NestedKey | None = None,
+                          success_key: NestedKey | None = ("next", "success"),
+                          callback: Callable[[int, Mapping], None] | None = None) -> TensorDict:
+    """Run the alternation of the module docstring and return its per-iteration metrics.
+
+    Args:
+        collector: a TorchRL Collector built with ``reset_at_each_iter=True`` (each batch row starts an episode)
+            over an env whose reward is ``reward_model`` (a :class:`~rlblocks.collectors.learned_reward.LearnedReward`
+            transform); it must yield ``iterations * policy_steps`` batches.
+        reward_model: ``r_theta(observation, action) -> [...]`` (e.g. :class:`LinearReward`), trained in place.
+        demonstrations: the expert's episodes (a TensorDict or a replay buffer, e.g. from ``load_lerobot``).
+        policy_update: ``update(batch) -> {name: value}``, one policy-optimisation step (e.g. :func:`ppo_update`).
+        gamma: the discount of the feature expectations (use the policy optimiser's).
+        iterations: reward updates (outer loop). policy_steps: collected batches and policy updates per iteration.
+        reward_optimizer: default Adam(lr, weight_decay) over ``reward_model``'s parameters.
+        features: ``phi(observation, action)`` for the reported gap (default ``reward_model.features``).
+        importance_weights: weight the policy's episodes by ``exp(R_theta - log q)``, ``log q`` the sum of
+            ``log_prob_key`` (guided cost learning); default False (uniform: the gradient is ``mu_E - mu_pi``).
+        true_reward_key: where the batch keeps the env's own reward (``LearnedReward(..., original_key=...)``).
+        success_key: a success flag read at each episode's last step, when the batch has it.
+        callback: called as ``callback(i, metrics)`` after each iteration (progress bars, loggers).
+
+    Returns:
+        TensorDict ``[iterations]``: ``feature_gap`` (``||mu_E - mu_pi||_2`` before the reward step),
+        ``feature_gap_inf`` (L-inf), ``reward_norm`` (L2 of the reward's parameters after it), ``irl_loss``,
+        ``policy_learned_return`` / ``expert_learned_return`` (mean discounted ``R_theta``), and when available
+        ``true_return`` (mean undiscounted return of the env's reward), ``success_rate`` and the policy update's
+        scalars (prefixed ``policy/``).
+    """
+    if iterations < 1 or policy_steps < 1:
+        raise ValueError(f"iterations and policy_steps must be >= 1; got {iterations}, {policy_steps}")
+    if getattr(collector, "reset_at_each_iter", True) is False:
+        raise ValueError("the collector must reset at each batch (Collector(..., reset_at_each_iter=True)): feature "
+                         "expectations count time from each episode's start")
+    features = getattr(reward_model, "features", None) if features is None else features
+    keys = dict(observation_key=observation_key, action_key=action_key, done_key=done_key)
+    params = [p for p in reward_model.parameters() if p.requires_grad]
+    if reward_optimizer is None:
+        reward_optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
+    expert_rows, expert_done = as_episode_rows(demonstrations, done_key=done_key)
+    expert_rows = expert_rows.select(*(k for k in (observation_key, action_key) if k in expert_rows.keys(True)))
+    expert_rows.set(done_key, expert_done)
+    mu_e = None if features is None else feature_expectations(expert_rows, features, gamma=gamma, **keys)
+    batches, history = iter(collector), []
+    for i in range(iterations):
+        policy_metrics = {}
+        for _ in range(policy_steps):
+            try:
+                batch = next(batches)
+            except StopIteration:
+                raise RuntimeError(f"the collector stopped after {i} iterations: give it total_frames >= "
+                                   f"iterations * policy_steps * frames_per_batch (or -1)") from None
+            rows, done = as_episode_rows(batch, done_key=done_key)
+            stats = {}
+            if true_reward_key is not None and true_reward_key in rows.keys(True):
+                stats["true_return"] = _episode_stat(rows, done, true_reward_key, "sum")
+            if success_key is not None and success_key in rows.keys(True):
+                stats["success_rate"] = _episode_stat(rows, done, success_key, "last")
+            policy_metrics = {f"policy/{k}": v for k, v in policy_update(batch).items()}
+            collector.update_policy_weights_()
+        # outer step on the last batch (collected by the policy before its last update)
+        policy_rows = rows.select(*(k for k in (observation_key, action_key, log_prob_key) if k in rows.keys(True)))
+        policy_rows.set(done_key, done)
+        r_e = discounted_returns(expert_rows, reward_model, gamma=gamma, **keys)
+        r_pi = discounted_returns(policy_rows, reward_model, gamma=gamma, **keys)
+        log_q = None
+        if importance_weights:
+            lp = policy_rows.get(log_prob_key).reshape(*done.shape, -1).sum(-1)
+            log_q = discounted_episode_sums(lp.unsqueeze(-1), done, 1.0).squeeze(-1)
+        loss = maxent_irl_loss(r_e, r_pi, log_q)
+        reward_optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        reward_optimizer.step()
+        m = {"irl_loss": float(loss.detach()), "policy_learned_return": float(r_pi.detach().mean()),
+             "expert_learned_return": float(r_e.detach().mean()), **stats, **policy_metrics}
+        if mu_e is not None:
+            with torch.no_grad():
+                gap = mu_e - feature_expectations(policy_rows, features, gamma=gamma, **keys)
+            m.update(feature_gap=float(gap.norm()), feature_gap_inf=float(gap.abs().max()))
+        m["reward_norm"] = float(torch.sqrt(sum((p.detach() ** 2).sum() for p in params)))
+        history.append(m)
+        if callback is not None:
+            callback(i, m)
+    names = sorted({k for m in history for k in m})
+    return TensorDict({k: torch.tensor([m.get(k, float("nan")) for m in history]) for k in names},
+                      batch_size=[len(history)])

@@ -1,0 +1,239 @@
+"""maxent-irl-pointmaze: continuous MaxEnt IRL from LeRobot demonstrations on PointMaze (U-maze, fixed goal).
+
+The scripted expert (``pointmaze_expert``: shortest-path waypoints + PD, Gaussian action noise) is recorded as a
+LeRobot v3.0 dataset (or an existing one is given with ``--dataset``) and read back with ``load_lerobot``. The
+task is ``PointMaze_UMaze-v3`` with the start and goal cells fixed (``--start`` / ``--goal``, row,col of the 5x5
+map), ``continuing_task=True`` (the ball may stay at the goal; the env pays 1 per step within 0.45 of it) and
+``--max-steps`` steps per episode. Continuous MaxEnt IRL (``maxent_irl_continuous``; Ziebart et al. 2008, Finn et
+al. 2016) fits a linear reward on normalised RBF features of the ball's (x, y); the inner loop is PPO
+(``rlblocks.losses.PPOLoss``) on the learned reward, which a ``LearnedReward`` transform writes into the
+collector's env (the env's own reward kept as ``true_reward``, never trained on). Reports the feature-expectation
+gap over iterations and the success rate (at the goal at the episode's end) and true return of the IRL policy
+against the expert's; CSV log, a PNG of the learned reward over the maze next to the true goal, and the curves.
+
+    rlblocks run maxent-irl-pointmaze --iterations 60 --eval-episodes 20
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from rlblocks.recipes._config import parse_config
+from rlblocks.recipes.common import make_collector, seed_everything
+from rlblocks.recipes.record import KEY_MAP
+
+ENV_ID = "PointMaze_UMaze-v3"
+UMAZE = [[1, 1, 1, 1, 1], [1, 0, 0, 0, 1], [1, 1, 1, 0, 1], [1, 0, 0, 0, 1], [1, 1, 1, 1, 1]]
+
+
+@dataclass
+class Config:
+    dataset: str = field(default="", metadata={"help": "LeRobot folder (default OUT_DIR/demos, recorded if missing)"})
+    record_episodes: int = field(default=20, metadata={"help": "expert episodes to record when it is missing"})
+    noise: float = field(default=0.1, metadata={"help": "std of the expert's action noise when recording"})
+    start: str = field(default="1,1", metadata={"help": "start cell 'row,col' of the U-maze map"})
+    goal: str = field(default="3,3", metadata={"help": "goal cell 'row,col' of the U-maze map"})
+    max_steps: int = field(default=150, metadata={"help": "steps per episode"})
+    iterations: int = field(default=40, metadata={"help": "reward updates (outer loop)"})
+    policy_steps: int = field(default=2, metadata={"help": "PPO batches per reward update (inner loop)"})
+    episodes_per_batch: int = field(default=4, metadata={"help": "whole episodes per collected batch"})
+    reward_lr: float = field(default=0.05, metadata={"help": "Adam learning rate of the reward weights"})
+    rbf_grid: int = field(default=7, metadata={"help": "RBF centres per axis over the maze's free area"})
+    gamma: float = field(default=0.99, metadata={"help": "discount (feature expectations and PPO)"})
+    lr: float = field(default=1e-3, metadata={"help": "PPO Adam learning rate"})
+    epochs: int = field(default=5, metadata={"help": "PPO epochs per batch"})
+    minibatch_size: int = field(default=100, metadata={"help": "PPO minibatch size"})
+    entropy_coeff: float = field(default=1e-3, metadata={"help": "PPO entropy bonus (the MaxEnt policy's entropy)"})
+    hidden: int = field(default=64, metadata={"help": "width of the actor's and critic's two hidden layers"})
+    eval_episodes: int = field(default=20, metadata={"help": "deterministic evaluation episodes (IRL policy, expert)"})
+    seed: int = field(default=0, metadata={"help": "random seed"})
+    out_dir: str = field(default="outputs/maxent-irl-pointmaze", metadata={"help": "CSV log, PNG, recorded demos"})
+
+
+def maze_map(start: str, goal: str) -> list:
+    """The U-maze map with ``"r"`` (reset) and ``"g"`` (goal) in the given free cells."""
+    m = [row[:] for row in UMAZE]
+    for text, mark in ((start, "r"), (goal, "g")):
+        i, j = (int(v) for v in text.split(","))
+        if not (0 <= i < 5 and 0 <= j < 5) or UMAZE[i][j] == 1:
+            raise SystemExit(f"cell {text!r} is not a free cell of the U-maze {UMAZE}")
+        m[i][j] = mark
+    return m
+
+
+def make_env(cfg: Config, seed: int, reward=None):
+    """The goal env (flat 6-dim observation, ``("next", "success")``), with the learned reward when given."""
+    from rlblocks.collectors.learned_reward import LearnedReward
+    from rlblocks.envs.goal_env import make_goal_env
+
+    env = make_goal_env(ENV_ID, seed=seed, maze_map=maze_map(cfg.start, cfg.goal), continuing_task=True,
+                        reset_target=False, max_episode_steps=cfg.max_steps)
+    if reward is not None:
+        env.append_transform(LearnedReward(reward, original_key="true_reward"))
+        env.train()  # append_transform leaves the transforms in eval mode
+    return env
+
+
+def make_actor_critic(obs_dim: int, act_dim: int, hidden: int):
+    """A Gaussian actor (state-independent log-std) and a state-value critic, both two tanh layers."""
+    from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
+    from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, ValueOperator
+
+    body = MLP(in_features=obs_dim, out_features=act_dim, num_cells=[hidden, hidden], activation_class=torch.nn.Tanh)
+    net = torch.nn.Sequential(body, AddStateIndependentNormalScale(act_dim, init_value=-0.5))
+    actor = ProbabilisticActor(TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+                               in_keys=["loc", "scale"], distribution_class=IndependentNormal, return_log_prob=True)
+    critic = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=[hidden, hidden],
+                               activation_class=torch.nn.Tanh), in_keys=["observation"])
+    return actor, critic
+
+
+def ensure_demos(cfg: Config, out: Path) -> Path:
+    root = Path(cfg.dataset) if cfg.dataset else out / "demos"
+    if (root / "meta" / "info.json").is_file():
+        return root
+    from tensordict.nn import TensorDictSequential
+    from torchrl.modules import AdditiveGaussianModule
+
+    from rlblocks.imitation import pointmaze_expert, record
+
+    print(f"no LeRobot dataset at {root}: recording {cfg.record_episodes} expert episodes there")
+    env = make_env(cfg, cfg.seed + 10_000)
+    policy = pointmaze_expert(env)
+    if cfg.noise > 0:
+        policy = TensorDictSequential(policy, AdditiveGaussianModule(env.action_spec, sigma_init=cfg.noise,
+                                                                     sigma_end=cfg.noise))
+    record(env, policy, root, cfg.record_episodes, task="reach the goal", frames_per_batch=cfg.max_steps,
+           robot_type="point", overwrite=True)
+    env.close()
+    return root
+
+
+def plot(reward, cfg: Config, metrics, path: Path, title: str) -> Path:
+    """Left: the learned reward over the maze's (x, y) plane (walls grey, true goal starred); right: the curves."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    m = maze_map(cfg.start, cfg.goal)
+    xs = torch.linspace(-2.5, 2.5, 101)
+    xx, yy = torch.meshgrid(xs, xs, indexing="xy")
+    obs = torch.zeros(*xx.shape, 6)
+    obs[..., 0], obs[..., 1] = xx, yy
+    with torch.no_grad():
+        r = reward(obs, torch.zeros(*xx.shape, 2))
+    wall = torch.tensor([[c == 1 for c in row] for row in m])
+    i = ((2.5 - yy) // 1).long().clamp(0, 4)
+    j = ((xx + 2.5) // 1).long().clamp(0, 4)
+    r = torch.where(wall[i, j], torch.nan, r)
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.5))
+    im = ax.imshow(r.numpy(), origin="lower", extent=(-2.5, 2.5, -2.5, 2.5), cmap="viridis")
+    fig.colorbar(im, ax=ax, fraction=0.04)
+    for text, mark, color in ((cfg.goal, "*", "red"), (cfg.start, "o", "white")):
+        gi, gj = (int(v) for v in text.split(","))
+        ax.plot(gj - 2.0, 2.0 - gi, mark, color=color, markersize=16, markeredgecolor="black",
+                label="true goal" if mark == "*" else "start")
+    ax.set_title("learned reward r(x, y) (walls blank)")
+    ax.legend(loc="lower left", fontsize=8)
+    it = torch.arange(1, metrics.shape[0] + 1)
+    bx.plot(it, metrics["feature_gap"] / metrics["feature_gap"][0], label="feature gap / initial")
+    if "success_rate" in metrics.keys():
+        bx.plot(it, metrics["success_rate"], label="success rate (training batches)")
+    bx.set_xlabel("IRL iteration")
+    bx.grid(alpha=0.3)
+    bx.legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = None) -> dict:
+    cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
+    if min(cfg.iterations, cfg.policy_steps, cfg.episodes_per_batch, cfg.max_steps) <= 0 or cfg.eval_episodes < 0:
+        raise SystemExit("--iterations, --policy-steps, --episodes-per-batch, --max-steps must be > 0")
+    seed_everything(cfg.seed)
+    out = Path(cfg.out_dir)
+    root = ensure_demos(cfg, out)
+
+    from torchrl.objectives import ValueEstimators
+    from torchrl.record.loggers import CSVLogger
+
+    from rlblocks.imitation import evaluate_policy, load_lerobot, pointmaze_expert
+    from rlblocks.imitation.maxent_irl_continuous import maxent_irl_continuous, ppo_update
+    from rlblocks.imitation.maxent_irl_features import LinearReward, RBFFeatures, StateActionFeatures
+    from rlblocks.losses import PPOLoss
+
+    demos = load_lerobot(root, key_map=KEY_MAP)
+    n_demos = len(demos.meta.episodes)
+    rbf = RBFFeatures.grid([-1.5, -1.5], [1.5, 1.5], [cfg.rbf_grid] * 2, dims=[0, 1], normalize=True)
+    reward = LinearReward(StateActionFeatures(rbf))
+    env = make_env(cfg, cfg.seed, reward)
+    actor, critic = make_actor_critic(env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1],
+                                      cfg.hidden)
+    with torch.no_grad():
+        actor(env.reset()), critic(env.reset())
+    loss = PPOLoss(actor, critic, entropy_coeff=cfg.entropy_coeff, functional=False)
+    loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=0.95)
+    update = ppo_update(loss, torch.optim.Adam(loss.parameters(), lr=cfg.lr), epochs=cfg.epochs,
+                        minibatch_size=cfg.minibatch_size)
+    collector = make_collector(lambda: env, actor, frames_per_batch=cfg.episodes_per_batch * cfg.max_steps,
+                               total_frames=-1, seed=cfg.seed,
+                               reset_at_each_iter=True)  # whole episodes from a reset (see maxent_irl_continuous)
+    logger = CSVLogger(exp_name="maxent-irl-pointmaze", log_dir=str(out))
+    bar = tqdm(total=cfg.iterations, desc=prog, unit="it")
+
+    def log(i, m):
+        for key, value in m.items():
+            logger.log_scalar(key.replace("/", "_"), value, step=i + 1)
+        bar.set_postfix(gap=f"{m['feature_gap']:.3f}", success=f"{m.get('success_rate', float('nan')):.2f}")
+        bar.update(1)
+
+    print(f"{prog}: {n_demos} demonstrations ({len(demos)} frames) from {root}")
+    start = time.perf_counter()
+    metrics = maxent_irl_continuous(collector, reward, demos, update, gamma=cfg.gamma, iterations=cfg.iterations,
+                                    policy_steps=cfg.policy_steps, lr=cfg.reward_lr,
+                                    true_reward_key=("next", "true_reward"), callback=log)
+    seconds = time.perf_counter() - start
+    bar.close()
+    collector.shutdown()
+    gap = metrics["feature_gap"]
+    with torch.no_grad():  # the learned reward at the centres of the goal and start cells
+        cells = [[int(v) for v in c.split(",")] for c in (cfg.goal, cfg.start)]
+        xy = torch.tensor([[j - 2.0, 2.0 - i] for i, j in cells])
+        r_goal, r_start = reward(torch.cat([xy, torch.zeros(2, 4)], -1)).tolist()
+    summary = {"demos": n_demos, "seconds": seconds, "iterations": cfg.iterations,
+               "frames": cfg.iterations * cfg.policy_steps * cfg.episodes_per_batch * cfg.max_steps,
+               "feature_gap_first": float(gap[0]), "feature_gap_last": float(gap[-3:].mean()),
+               "train_success_last": float(metrics["success_rate"][-3:].mean()), "reward_goal": r_goal,
+               "reward_start": r_start}
+    if cfg.eval_episodes:
+        eval_env = make_env(cfg, cfg.seed + 1)
+        for name, policy in (("irl", actor), ("expert", pointmaze_expert(eval_env))):
+            ev = evaluate_policy(eval_env, policy, episodes=cfg.eval_episodes, max_steps=cfg.max_steps)
+            summary[f"{name}_success_rate"] = ev["success"].float().mean().item()
+            summary[f"{name}_return"] = ev["return"].float().mean().item()
+            logger.log_scalar(f"eval_{name}_success_rate", summary[f"{name}_success_rate"], step=cfg.iterations)
+            logger.log_scalar(f"eval_{name}_return", summary[f"{name}_return"], step=cfg.iterations)
+        eval_env.close()
+    title = (f"MaxEnt IRL on {ENV_ID} ({n_demos} demos): gap {summary['feature_gap_first']:.2f} -> "
+             f"{summary['feature_gap_last']:.2f}"
+             + (f"; success IRL {summary['irl_success_rate']:.0%} vs expert {summary['expert_success_rate']:.0%}"
+                if cfg.eval_episodes else ""))
+    summary["png"] = str(plot(reward, cfg, metrics, out / "maxent_irl_pointmaze.png", title))
+    env.close()
+    print(f"{prog}: {summary['frames']} frames, {cfg.iterations} iterations in {seconds:.1f} s; {title}; "
+          f"saved {summary['png']}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,203 @@
+"""Continuous MaxEnt IRL: episode sums against hand loops, the gradient identity, and the outer loop on a 1-D task."""
+
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from rlblocks.imitation.lerobot import load_lerobot
+from rlblocks.imitation.maxent_irl_continuous import (
+    discounted_returns,
+    feature_expectations,
+    maxent_irl_continuous,
+    ppo_update,
+)
+from rlblocks.imitation.maxent_irl_features import (
+    LinearReward,
+    QuadraticFeatures,
+    RBFFeatures,
+    StateActionFeatures,
+    discounted_episode_sums,
+    episode_index,
+    maxent_irl_loss,
+)
+
+REACH = Path(__file__).resolve().parents[1] / "data" / "lerobot" / "reach"  # 20 episodes x 50 frames, 13-dim state
+
+
+def hand_sums(x, done, gamma):
+    """The per-episode discounted sums by a plain Python loop over rows and steps."""
+    out = []
+    for r in range(x.shape[0]):
+        acc, t = torch.zeros(x.shape[-1], dtype=torch.float64), 0
+        for s in range(x.shape[1]):
+            acc = acc + gamma**t * x[r, s].double()
+            t += 1
+            if done[r, s] or s == x.shape[1] - 1:
+                out.append(acc)
+                acc, t = torch.zeros_like(acc), 0
+    return torch.stack(out)
+
+
+def test_episode_sums_equal_a_hand_loop_across_boundaries():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(3, 7, 2, generator=g, dtype=torch.float64)
+    done = torch.zeros(3, 7, dtype=torch.bool)
+    done[0, 1] = done[0, 4] = True  # row 0: episodes [0,1], [2,4], [5,6] (the last cut short)
+    done[2, 6] = True  # row 2: one episode ending at the row's end
+    episode, t, n = episode_index(done)
+    assert n == 5 and t[0].tolist() == [0, 1, 0, 1, 2, 0, 1] and episode[0].tolist() == [0, 0, 1, 1, 1, 2, 2]
+    torch.testing.assert_close(discounted_episode_sums(x, done, 0.8), hand_sums(x, done, 0.8))
+    # gamma = 1: the plain sums; their total is the sum over all steps
+    torch.testing.assert_close(discounted_episode_sums(x, done, 1.0).sum(0), x.sum((0, 1)))
+
+
+def test_feature_expectations_on_a_lerobot_buffer_count_time_from_each_episode():
+    rb = load_lerobot(REACH, key_map={"observation.state": "observation"})
+    td = rb[:]
+    phi = lambda obs, act: torch.cat([obs[..., :3], act], -1)  # noqa: E731
+    gamma = 0.95
+    mu = feature_expectations(rb, phi, gamma=gamma)  # the buffer itself, its storage in order
+    # reference: the dataset's own frame index as t, averaged over its episode ids
+    w = gamma ** td["frame"].double()
+    per_frame = w.unsqueeze(-1) * phi(td["observation"], td["action"]).double()
+    episodes = td["episode"].unique()
+    ref = torch.stack([per_frame[td["episode"] == e].sum(0) for e in episodes]).mean(0)
+    torch.testing.assert_close(mu.double(), ref, rtol=1e-5, atol=1e-5)
+    # episode ids alone delimit episodes: without the done flags the estimate is unchanged
+    no_done = td.clone()
+    no_done["next", "done"] = torch.zeros_like(no_done["next", "done"])
+    torch.testing.assert_close(feature_expectations(no_done, phi, gamma=gamma), mu)
+
+
+def test_linear_reward_gradient_is_the_feature_expectation_gap():
+    g = torch.Generator().manual_seed(1)
+    feats = StateActionFeatures(RBFFeatures.grid([-1.0], [1.0], [5]), QuadraticFeatures(2))
+    reward = LinearReward(feats)
+    with torch.no_grad():
+        reward.theta.copy_(torch.randn(7, generator=g))
+
+    def data(rows, steps, shift):
+        done = torch.zeros(rows, steps, 1, dtype=torch.bool)
+        done[:, steps // 2] = True
+        return TensorDict({"observation": torch.randn(rows, steps, 1, generator=g) + shift,
+                           "action": torch.randn(rows, steps, 2, generator=g), ("next", "done"): done},
+                          batch_size=[rows, steps])
+
+    expert, policy = data(4, 9, 0.5), data(6, 9, -0.5)
+    loss = maxent_irl_loss(discounted_returns(expert, reward, gamma=0.9), discounted_returns(policy, reward, gamma=0.9))
+    (grad,) = torch.autograd.grad(-loss, reward.theta)
+    gap = feature_expectations(expert, feats, gamma=0.9) - feature_expectations(policy, feats, gamma=0.9)
+    torch.testing.assert_close(grad, gap)
+    # the loss value is the difference of mean discounted returns, i.e. theta^T (mu_pi - mu_E)
+    torch.testing.assert_close(loss.detach(), -(reward.theta.detach() @ gap))
+
+
+def test_importance_weights_are_uniform_when_q_is_the_maxent_distribution():
+    g = torch.Generator().manual_seed(2)
+    theta = torch.randn(4, generator=g, requires_grad=True)
+    phi_e, phi_p = torch.randn(5, 4, generator=g), torch.randn(8, 4, generator=g)
+    r_e, r_p = phi_e @ theta, phi_p @ theta
+    (uniform,) = torch.autograd.grad(maxent_irl_loss(r_e, r_p), theta, retain_graph=True)
+    # q(tau) ∝ exp(R(tau)): the guided-cost-learning weights exp(R)/q are constant
+    (weighted,) = torch.autograd.grad(maxent_irl_loss(r_e, r_p, r_p.detach() + 3.0), theta, retain_graph=True)
+    torch.testing.assert_close(weighted, uniform)
+    torch.testing.assert_close(uniform, phi_p.mean(0) - phi_e.mean(0))
+    # any other q: the gradient is the self-normalised weighted mean of the samples' features
+    log_q = torch.randn(8, generator=g)
+    (grad,) = torch.autograd.grad(maxent_irl_loss(r_e, r_p, log_q), theta)
+    w = torch.softmax(r_p.detach() - log_q, 0)
+    torch.testing.assert_close(grad, (w.unsqueeze(-1) * phi_p).sum(0) - phi_e.mean(0))
+
+
+def test_rbf_features_plain_and_normalised():
+    rbf = RBFFeatures(torch.tensor([[0.0, 0.0], [1.0, 0.0]]), 0.5, dims=[1, 2])
+    obs = torch.tensor([9.0, 0.5, 0.0])  # dims 1, 2 -> (0.5, 0): halfway between the centres
+    torch.testing.assert_close(rbf(obs), torch.full((2,), float(torch.exp(torch.tensor(-0.5)))))
+    norm = RBFFeatures.grid([-1.0, -1.0], [1.0, 1.0], [3, 3], normalize=True)
+    x = torch.randn(10, 2) * 3
+    torch.testing.assert_close(norm(x).sum(-1), torch.ones(10))
+    far = norm(torch.tensor([50.0, 0.0]))  # far right of the grid: all weight on the column x = 1 (ids 6, 7, 8)
+    torch.testing.assert_close(far[6:], torch.softmax(-torch.tensor([1.0, 0.0, 1.0]) / 2, 0))  # sigma = 1
+    assert far[:6].sum() < 1e-20
+    with pytest.raises(ValueError, match="dims"):
+        RBFFeatures(torch.zeros(3, 2), 1.0, dims=[0])
+
+
+def _lq_setup(seed: int, rows: int = 16, horizon: int = 20):
+    from tensordict.nn import AddStateIndependentNormalScale
+    from torchrl.envs import StepCounter, TransformedEnv
+    from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, ValueOperator
+    from torchrl.objectives import ValueEstimators
+
+    from rlblocks.collectors.learned_reward import LearnedReward
+    from rlblocks.envs.control import LinearQuadraticEnv
+    from rlblocks.losses import PPOLoss
+
+    def lq(s):  # x' = x + 0.2 u, starts x0 ~ N(-1, 0.5^2)
+        one = torch.ones(rows, 1, 1)
+        return LinearQuadraticEnv(one, 0.2 * one, one, one, init_mean=torch.full((rows, 1), -1.0),
+                                  init_cov=0.25 * torch.eye(1), seed=s)
+
+    expert = TensorDictModule(lambda x: 2.0 * (1.0 - x), in_keys=["observation"], out_keys=["action"])  # goal x = 1
+    demos = TransformedEnv(lq(seed), StepCounter(horizon)).rollout(horizon, expert)
+    reward = LinearReward(StateActionFeatures(RBFFeatures.grid([-2.5], [2.5], [11], sigma=0.5, normalize=True)))
+    env = TransformedEnv(lq(seed + 1), LearnedReward(reward, original_key="true_reward"))
+    env.append_transform(StepCounter(horizon))
+    net = torch.nn.Sequential(MLP(in_features=1, out_features=1, num_cells=[16], activation_class=torch.nn.Tanh),
+                              AddStateIndependentNormalScale(1))
+    actor = ProbabilisticActor(TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+                               in_keys=["loc", "scale"], distribution_class=IndependentNormal, return_log_prob=True)
+    critic = ValueOperator(MLP(in_features=1, out_features=1, num_cells=[16], activation_class=torch.nn.Tanh),
+                           in_keys=["observation"])
+    loss = PPOLoss(actor, critic, entropy_coeff=0.0, functional=False)
+    loss.make_value_estimator(ValueEstimators.GAE, gamma=0.9, lmbda=0.95)
+    update = ppo_update(loss, torch.optim.Adam(loss.parameters(), lr=3e-3), epochs=4, minibatch_size=64)
+    return env, actor, reward, demos, update
+
+
+def _fit(seed: int, iterations: int):
+    from torchrl.collectors import Collector
+
+    torch.manual_seed(seed)
+    env, actor, reward, demos, update = _lq_setup(1 + 10 * seed)
+    collector = Collector(env, actor, frames_per_batch=16 * 20, total_frames=-1, reset_at_each_iter=True)
+    m = maxent_irl_continuous(collector, reward, demos, update, gamma=0.9, iterations=iterations, lr=0.1,
+                              true_reward_key=("next", "true_reward"))
+    collector.shutdown()
+    xs = torch.linspace(-2.5, 2.5, 51).unsqueeze(-1)
+    with torch.no_grad():
+        r = reward(xs)
+    return m, xs.squeeze(-1), r
+
+
+def test_a_few_outer_steps_already_rank_the_goal_above_the_start():
+    m, xs, r = _fit(0, 3)
+    assert m.shape == (3,) and torch.isfinite(m["true_return"]).all() and (m["reward_norm"] > 0).all()
+    # the expert dwells at x = 1, the untrained policy near its start x = -1: the reward rises at 1, falls at -1
+    assert r[(xs - 1.0).abs().argmin()] > r[(xs + 1.0).abs().argmin()] + 0.2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1])
+def test_outer_loop_closes_the_gap_and_ranks_the_goal_first(seed):
+    m, xs, r = _fit(seed, 18)
+    gap = m["feature_gap"]
+    assert gap[-3:].mean() < 0.5 * gap[0], gap  # the policy's feature expectations approach the expert's
+    assert abs(float(xs[r.argmax()]) - 1.0) <= 0.5  # the learned reward peaks at the expert's goal x = 1
+    assert r[(xs - 1.0).abs().argmin()] > r[(xs + 1.0).abs().argmin()] + 1.0  # goal well above the start
+
+
+def test_outer_loop_rejects_a_collector_that_does_not_reset():
+    from torchrl.collectors import Collector
+
+    env, actor, reward, demos, update = _lq_setup(3, rows=2, horizon=5)
+    collector = Collector(env, actor, frames_per_batch=10, total_frames=10)
+    with pytest.raises(ValueError, match="reset_at_each_iter=True"):
+        maxent_irl_continuous(collector, reward, demos, update, iterations=1)
+    collector.reset_at_each_iter = True
+    with pytest.raises(RuntimeError, match="total_frames"):
+        maxent_irl_continuous(collector, reward, demos, update, iterations=2)
+    collector.shutdown()
