@@ -1,6 +1,7 @@
 """TorchRL environments and the tabular MDP factories of the course."""
 
 from .bandits import BanditEnv, ContextualBanditEnv
+from .chain import chain
 from .control import (
     LinearQuadraticEnv,
     angle_normalize,
@@ -25,6 +26,7 @@ __all__ = [
     "angle_normalize",
     "cartpole_cost",
     "cartpole_dynamics",
+    "chain",
     "gridworld",
     "make_goal_env",
     "pendulum_cost",

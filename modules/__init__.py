@@ -1,6 +1,7 @@
 """rlblocks.modules (components land here issue by issue; see README)."""
 
 from .bandits import UCB1, BanditAgent, EpsilonGreedy
+from .bonuses import CountBonus, HashCountBonus, RNDBonus, count_bonus, simhash_bits, simhash_code
 from .controllers import LinearFeedbackPolicy, MPCPolicy
 from .gaussian_sampler import GaussianSampler
 from .linucb import LinUCB, sherman_morrison
@@ -8,6 +9,12 @@ from .tabular import TabularPolicy
 from .thompson import ThompsonSampling, sample_beta, sample_gamma
 
 __all__ = [
+    "CountBonus",
+    "HashCountBonus",
+    "RNDBonus",
+    "count_bonus",
+    "simhash_bits",
+    "simhash_code",
     "BanditAgent",
     "EpsilonGreedy",
     "GaussianSampler",

@@ -67,6 +67,11 @@ RECIPES: dict[str, tuple[str, str, dict]] = {
         "TorchRL's DQNLoss in the same loop.",
         {},
     ),
+    "ppo-bonus": (
+        "rlblocks.recipes.ppo_bonus",
+        "PPO with and without a count bonus (beta / sqrt(N(s))) on a 20-state chain with a distractor; PNG + CSV.",
+        {},
+    ),
     "ppo-hopper": (_PG, "PPO (clip) on MuJoCo Hopper-v5.", {"loss": "ppo", **_HOPPER}),
     "trpo-hopper": (_PG, "TRPO on MuJoCo Hopper-v5.", {**_TRPO, **_HOPPER, "lr": 1e-3}),
 }

@@ -1,0 +1,189 @@
+"""ppo-bonus: PPO with and without a count-based exploration bonus on a long chain with a distractor.
+
+The chain (``rlblocks.envs.chain``): ``--chain`` states, start at the left end; going left at the left end pays
+0.01, going right at the right end pays 1, episodes of ``--horizon`` steps. Plain PPO finds the 0.01 and stays there;
+with ``IntrinsicBonus(CountBonus(S))`` in the env (reward ``r + beta / sqrt(N(s'))``, counts of the states reached)
+the same PPO walks to the far end. One-hot observations, ``torchrl.collectors.Collector`` (``MultiSyncCollector``
+with ``--workers N``, counts then shared across processes), GAE, our ``PPOLoss``. Logs CSV per variant, prints the
+frame at which the far reward was first reached and the greedy policy's return, and saves a PNG of both curves.
+
+    rlblocks run ppo-bonus --chain 20 --total-frames 20000 --seed 0
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from rlblocks.collectors.fast_rollout import epoch_minibatches, loss_data_keys
+from rlblocks.recipes._config import parse_config
+from rlblocks.recipes.common import make_collector, seed_everything
+
+VARIANTS = ("plain", "count")
+
+
+@dataclass
+class Config:
+    variants: str = field(default="plain,count", metadata={"help": f"comma-separated subset of {VARIANTS}"})
+    chain: int = field(default=20, metadata={"help": "number of states of the chain"})
+    horizon: int = field(default=0, metadata={"help": "steps per episode (0: 1.5 x chain)"})
+    small_reward: float = field(default=0.01, metadata={"help": "reward of going left at the left end"})
+    beta: float = field(default=0.1, metadata={"help": "count bonus scale: beta / sqrt(N(s'))"})
+    total_frames: int = field(default=20_000, metadata={"help": "environment steps per variant"})
+    frames_per_batch: int = field(default=1_000, metadata={"help": "steps per batch (all envs and workers)"})
+    num_envs: int = field(default=10, metadata={"help": "chain copies stepped together per collector process"})
+    workers: int = field(default=1, metadata={"help": "collector processes (MultiSyncCollector when > 1)"})
+    epochs: int = field(default=4, metadata={"help": "PPO passes over each batch"})
+    minibatch_size: int = field(default=250, metadata={"help": "samples per gradient step"})
+    lr: float = field(default=3e-3, metadata={"help": "Adam learning rate"})
+    gamma: float = field(default=0.99, metadata={"help": "discount"})
+    gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
+    entropy_coeff: float = field(default=0.01, metadata={"help": "PPO entropy bonus"})
+    hidden: int = field(default=32, metadata={"help": "hidden width of actor and critic"})
+    seed: int = field(default=0, metadata={"help": "random seed"})
+    out_dir: str = field(default="outputs/ppo-bonus", metadata={"help": "CSV logs and the PNG"})
+
+
+def make_env(cfg: Config, bonus=None, seed: int | None = None):
+    """The chain as a batched ``TabularMDPEnv`` (one-hot), episode return of the *extrinsic* reward (``RewardSum``
+    before the bonus), a ``StepCounter`` horizon and, with ``bonus``, ``IntrinsicBonus(bonus, reward_coeff=1)``."""
+    from torchrl.envs import RewardSum, StepCounter, TransformedEnv
+
+    from rlblocks.collectors.bonus_transforms import IntrinsicBonus
+    from rlblocks.envs import TabularMDPEnv
+    from rlblocks.envs.chain import chain
+
+    mdp = chain(cfg.chain, small_reward=cfg.small_reward, gamma=cfg.gamma)
+    env = TransformedEnv(TabularMDPEnv(mdp, num_envs=cfg.num_envs, observation="onehot", seed=seed),
+                         StepCounter(cfg.horizon or (3 * cfg.chain) // 2))
+    env.append_transform(RewardSum(in_keys=["reward"], out_keys=["episode_reward"]))
+    if bonus is not None:
+        env.append_transform(IntrinsicBonus(bonus, reward_coeff=1.0))
+    env.train()  # append_transform leaves transforms in eval mode (IntrinsicBonus counts either way)
+    return env
+
+
+def make_agent(cfg: Config):
+    from tensordict.nn import TensorDictModule
+    from torchrl.data import Categorical
+    from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
+
+    S, mlp = cfg.chain, dict(num_cells=[cfg.hidden], activation_class=torch.nn.Tanh)
+    logits = TensorDictModule(MLP(in_features=S, out_features=2, **mlp), in_keys=["observation"], out_keys=["logits"])
+    actor = ProbabilisticActor(logits, in_keys=["logits"], spec=Categorical(2), return_log_prob=True,
+                               distribution_class=torch.distributions.Categorical)
+    critic = ValueOperator(MLP(in_features=S, out_features=1, **mlp), in_keys=["observation"])
+    return actor, critic
+
+
+def greedy_return(cfg: Config, actor) -> float:
+    """Extrinsic return of the deterministic (argmax) policy over one horizon from the start."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    env = make_env(cfg, seed=cfg.seed)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(cfg.horizon or (3 * cfg.chain) // 2, actor)
+    return float(rollout["next", "reward"].sum(-2).mean())
+
+
+def train(cfg: Config, variant: str) -> dict:
+    from torchrl.objectives import ValueEstimators
+    from torchrl.record.loggers import CSVLogger
+
+    from rlblocks.losses import PPOLoss
+    from rlblocks.modules.bonuses import CountBonus
+
+    seed_everything(cfg.seed)
+    bonus = CountBonus(cfg.chain, beta=cfg.beta) if variant == "count" else None
+    if bonus is not None and cfg.workers > 1:
+        bonus.share_memory()  # the workers' env copies count into the same table
+    actor, critic = make_agent(cfg)
+    loss = PPOLoss(actor, critic, entropy_coeff=cfg.entropy_coeff, loss_critic_type="l2", functional=False)
+    loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=cfg.gae_lambda)
+    optim = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
+    collector = make_collector(lambda: make_env(cfg, bonus), actor, frames_per_batch=cfg.frames_per_batch,
+                               total_frames=cfg.total_frames, workers=cfg.workers, seed=cfg.seed)
+    logger = CSVLogger(exp_name=variant, log_dir=cfg.out_dir)
+    frames, first_far, curve = 0, None, ([], [], [])
+    for batch in collector:
+        frames += batch.numel()
+        done = batch["next", "done"].squeeze(-1)
+        returns = batch["next", "episode_reward"][done]
+        far = float((returns >= 1.0).float().mean()) if returns.numel() else 0.0
+        if far > 0 and first_far is None:
+            first_far = frames
+        curve[0].append(frames)
+        curve[1].append(far)
+        curve[2].append(float(returns.mean()) if returns.numel() else 0.0)
+        logger.log_scalar("far_reward_fraction", far, step=frames)
+        logger.log_scalar("episode_return", curve[2][-1], step=frames)
+        with torch.no_grad():
+            loss.value_estimator(batch)
+        flat = batch.reshape(-1).select(*loss_data_keys(loss), strict=False)
+        for minibatch in epoch_minibatches(flat, cfg.minibatch_size, epochs=cfg.epochs):
+            out = loss(minibatch)
+            optim.zero_grad(set_to_none=True)
+            (out["loss_objective"] + out["loss_entropy"] + out["loss_critic"]).backward()
+            torch.nn.utils.clip_grad_norm_(loss.parameters(), 0.5)
+            optim.step()
+        collector.update_policy_weights_()
+    collector.shutdown()
+    result = {"first_far_frame": first_far, "final_far_fraction": curve[1][-1], "curve": curve, "frames": frames,
+              "greedy_return": greedy_return(cfg, actor)}
+    if bonus is not None:
+        result["visits"] = int(bonus.counts.sum())
+        result["states_visited"] = int((bonus.counts > 0).sum())
+    return result
+
+
+def plot(results: dict, path: Path, title: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for variant, res in results.items():
+        x, far, ret = res["curve"]
+        axes[0].plot(x, far, label=variant)
+        axes[1].plot(x, ret, label=variant)
+    axes[0].set_ylabel("episodes reaching the far reward")
+    axes[1].set_ylabel("extrinsic episode return")
+    for ax in axes:
+        ax.set_xlabel("frames")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main(argv=None, prog: str = "ppo-bonus", defaults: dict | None = None) -> dict:
+    cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
+    variants = [v.strip() for v in cfg.variants.split(",") if v.strip()]
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad or not variants:
+        raise SystemExit(f"--variants takes a comma-separated subset of {VARIANTS}; got {cfg.variants!r}")
+    if cfg.frames_per_batch % (cfg.num_envs * cfg.workers):
+        raise SystemExit(f"--frames-per-batch ({cfg.frames_per_batch}) must be a multiple of --num-envs x --workers "
+                         f"({cfg.num_envs} x {cfg.workers})")
+    results = {}
+    for variant in variants:
+        start = time.perf_counter()
+        results[variant] = train(cfg, variant)
+        res = results[variant]
+        print(f"{prog} [{variant}]: {res['frames']} frames in {time.perf_counter() - start:.1f} s; far reward first "
+              f"reached at frame {res['first_far_frame']}; share of the last batch's episodes reaching it "
+              f"{res['final_far_fraction']:.2f}; greedy return {res['greedy_return']:.2f}")
+    plot(results, Path(cfg.out_dir) / "ppo_bonus.png", title=f"chain of {cfg.chain} states, seed {cfg.seed}")
+    return results
+
+
+if __name__ == "__main__":
+    main()
