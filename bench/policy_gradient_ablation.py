@@ -119,7 +119,8 @@ def update_variant(algo: str, policy: str, functional: bool, fast_optim: bool, l
     loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=cfg.gae_lambda)
     natural = algo == "trpo"
     params = list(critic.parameters() if natural else loss.parameters())
-    optim = pg.make_optimizer(cfg, params) if fast_optim else torch.optim.Adam(params, lr=cfg.lr, eps=1e-5)
+    adam = pg.make_adam(params, lr=cfg.lr, eps=cfg.adam_eps) if fast_optim else None  # fused
+    optim = adam or torch.optim.Adam(params, lr=cfg.lr, eps=1e-5)
     collector = Collector(pg.make_env(cfg.env, num_envs=8), actor, frames_per_batch=1024, total_frames=-1)
     batch = next(iter(collector))
     collector.shutdown()

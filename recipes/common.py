@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 import random
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -136,3 +137,34 @@ def plot_learning_curve(
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+@torch.no_grad()
+def orthogonal_init_(module: torch.nn.Module, head_gain: float) -> None:
+    """Orthogonal weights with gain sqrt(2) and zero biases for the hidden layers, ``head_gain`` for the output
+    layer (stable-baselines3's ``ortho_init``: 0.01 for the policy head, 1 for the value head)."""
+    layers = [m for m in module.modules() if isinstance(m, torch.nn.Linear)]
+    for i, layer in enumerate(layers):
+        torch.nn.init.orthogonal_(layer.weight, gain=head_gain if i == len(layers) - 1 else math.sqrt(2))
+        torch.nn.init.zeros_(layer.bias)
+
+
+def collection_policy(actor):
+    """The collector's policy: the lean :class:`~rlblocks.modules.GaussianSampler` over the actor's own parameters
+    for the diagonal Gaussian (same samples' law, half the per-step cost), else the actor itself."""
+    from rlblocks.modules import GaussianSampler
+
+    try:
+        return GaussianSampler(actor)
+    except TypeError:
+        return actor
+
+
+def make_adam(params, *, lr: float, eps: float = 1e-8) -> torch.optim.Optimizer:
+    """Adam with the fused kernel (one call for all parameters; the per-parameter loop is a third of a small
+    network's update on CPU), falling back to the multi-tensor one where fused is unavailable."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
+    except (RuntimeError, ValueError):
+        return torch.optim.Adam(params, lr=lr, eps=eps, foreach=True)

@@ -28,7 +28,9 @@ from rlblocks.collectors.fast_rollout import VectorGymEnv, epoch_minibatches, lo
 from rlblocks.recipes._config import parse_config
 from rlblocks.recipes.common import (
     load_checkpoint,
+    make_adam,
     make_collector,
+    orthogonal_init_,
     plot_learning_curve,
     save_checkpoint,
     seed_everything,
@@ -117,16 +119,6 @@ def make_actor_critic(env, hidden: int, policy: str = "normal"):
     return actor, critic
 
 
-@torch.no_grad()
-def orthogonal_init_(module: torch.nn.Module, head_gain: float) -> None:
-    """Orthogonal weights with gain sqrt(2) and zero biases for the hidden layers, ``head_gain`` for the output
-    layer (stable-baselines3's ``ortho_init``: 0.01 for the policy head, 1 for the value head)."""
-    layers = [m for m in module.modules() if isinstance(m, torch.nn.Linear)]
-    for i, layer in enumerate(layers):
-        torch.nn.init.orthogonal_(layer.weight, gain=head_gain if i == len(layers) - 1 else math.sqrt(2))
-        torch.nn.init.zeros_(layer.bias)
-
-
 def collection_policy(actor):
     """The collector's policy: the lean :class:`~rlblocks.modules.GaussianSampler` over the actor's own parameters
     for the diagonal Gaussian (same samples' law, half the per-step cost), else the actor itself."""
@@ -160,16 +152,6 @@ def make_loss(cfg: Config, actor, critic):
         raise SystemExit(f"--loss must be one of {LOSSES}; got {cfg.loss!r}")
     loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=cfg.gae_lambda)
     return loss
-
-
-def make_optimizer(cfg: Config, params) -> torch.optim.Optimizer:
-    """Adam with the fused kernel (one call for all parameters; the per-parameter loop is a third of a small
-    network's update on CPU), falling back to the multi-tensor one where fused is unavailable."""
-    params = list(params)
-    try:
-        return torch.optim.Adam(params, lr=cfg.lr, eps=cfg.adam_eps, fused=True)
-    except (RuntimeError, ValueError):
-        return torch.optim.Adam(params, lr=cfg.lr, eps=cfg.adam_eps, foreach=True)
 
 
 def evaluate(env, actor, episodes: int, max_steps: int = 1000) -> float:
@@ -206,7 +188,7 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
         actor(env.reset()), critic(env.reset())
     loss = make_loss(cfg, actor, critic)
     natural = cfg.loss in ("trpo", "npg")
-    optim = make_optimizer(cfg, critic.parameters() if natural else loss.parameters())
+    optim = make_adam(critic.parameters() if natural else loss.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
     minibatch_loss = loss.critic_loss if natural else loss
     if cfg.compile:  # forward and backward of the minibatch loss as generated kernels (a one-off compile first)
         minibatch_loss = torch.compile(minibatch_loss)
