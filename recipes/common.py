@@ -46,6 +46,11 @@ def make_collector(
     else:
         if frames_per_batch % workers:
             raise ValueError(f"frames_per_batch={frames_per_batch} must be divisible by workers={workers}")
+        if isinstance(policy, torch.nn.Module) and "weight_sync_schemes" not in common:
+            from torchrl.weight_update import SharedMemWeightSyncScheme
+
+            # atomic: a worker sees new weights only at update_policy_weights_(), never a half-written mix
+            common["weight_sync_schemes"] = {"policy": SharedMemWeightSyncScheme(atomic=True)}
         collector = MultiSyncCollector([make_env] * workers, policy, **common)
     if seed is not None:
         collector.set_seed(seed)

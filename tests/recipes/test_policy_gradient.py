@@ -45,8 +45,7 @@ def test_bad_loss_name_is_rejected(tmp_path):
         main(["--loss", "a2c", "--out-dir", str(tmp_path)])
 
 
-WORKERS = pytest.param(["--num-envs", "4", "--workers", "2"], marks=[
-    pytest.mark.slow, pytest.mark.filterwarnings("ignore:SharedMemWeightSyncScheme:FutureWarning")])
+WORKERS = pytest.param(["--num-envs", "4", "--workers", "2"], marks=[pytest.mark.slow])
 LAYOUTS = [["--num-envs", "1", "--policy", "tanh-normal"], WORKERS]
 
 

@@ -37,7 +37,6 @@ def test_recipe_is_registered_and_rejects_bad_variants(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.filterwarnings("ignore:SharedMemWeightSyncScheme was created without:FutureWarning")  # TorchRL 0.15
 def test_two_workers_share_the_counts(tmp_path):
     results = main(["--variants", "count", "--workers", "2", "--total-frames", "4000", "--out-dir", str(tmp_path)])
     assert results["count"]["visits"] == results["count"]["frames"] == 4000
