@@ -2,22 +2,31 @@
 
     python bench/bandits.py            # 1000 instances x 10,000 steps; regret at T = 1e6 over 50 runs
     python bench/bandits.py --quick    # 1000 instances x 600 steps; regret at T = 1e5 over 10 runs
+    python bench/bandits.py --skip-regret --update-results bench/RESULTS.md   # rewrite the throughput block only
 
 Throughput. rlblocks runs a batch of 1000 independent instances through ``run_bandit`` (the tensor fast path), so
 one step makes 1000 decisions; mabwiser (a peer, ``pip install mabwiser``) makes one decision per
 ``predict`` + ``partial_fit``. The two are measured in alternating chunks in the same process (``--rounds`` pairs),
 so that load from other processes hits both alike; the table gives the median rate of each and the median, min and
-max of the per-round ratio. Torch runs on one thread (``torch.set_num_threads(1)``), as mabwiser does.
+max of the per-round ratio. Torch runs on one thread (``torch.set_num_threads(1)``) and numpy's BLAS too
+(``threadpoolctl``, when installed), as mabwiser runs. The load average (``os.getloadavg``) before and after is part
+of the report: on a shared machine both libraries slow down, not always alike.
 
 Regret. K = 10 Bernoulli arms, one of mean ``best_mean`` and nine of ``best_mean - 0.1`` (the best arm at a random
 index per run), ``--runs`` independent runs batched as instances; mean expected regret ``sum_t (mu* - mu_{a_t})``
 with its standard error. Targets at T = 1e6: Thompson <= 340, UCB1 <= 2300.
+
+``--update-results FILE`` replaces, in FILE, the block between this bench's throughput markers and (unless
+``--skip-regret``) the one between its regret markers; everything else in FILE is left as it is.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -31,6 +40,10 @@ from rlblocks.modules.thompson import ThompsonSampling
 
 K, DIM, GAP = 10, 10, 0.1
 TARGETS = {"UCB1": 2300.0, "Thompson": 340.0}
+RATIO_TARGET = 1000.0
+HEADING = "## Bandits (issue 5)"
+MARKERS = {part: (f"<!-- bench/bandits.py {part}: begin -->", f"<!-- bench/bandits.py {part}: end -->")
+           for part in ("throughput", "regret")}
 
 
 def _ours(name: str, instances: int, seed: int):
@@ -102,7 +115,15 @@ def regret(name: str, horizon: int, runs: int, best_mean: float, seed: int = 0) 
     return final.mean().item(), final.std().item() / runs**0.5, time.perf_counter() - start
 
 
-def main() -> None:
+def _one_blas_thread():
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # numpy's BLAS keeps its default threads
+        return contextlib.nullcontext()
+    return threadpool_limits(1)
+
+
+def main(argv=None) -> dict[str, str]:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="small sizes, a smoke run of the benchmark")
     parser.add_argument("--instances", type=int, default=1000)
@@ -114,41 +135,82 @@ def main() -> None:
     parser.add_argument("--skip-regret", action="store_true")
     parser.add_argument("--skip-throughput", action="store_true")
     parser.add_argument("--agents", nargs="+", default=["UCB1", "Thompson", "LinUCB"], help="throughput agents")
-    args = parser.parse_args()
+    parser.add_argument("--update-results", default=None, metavar="FILE",
+                        help="rewrite this bench's blocks (between its markers) in FILE, e.g. bench/RESULTS.md")
+    args = parser.parse_args(argv)
     steps = args.steps or (600 if args.quick else 10_000)
     rounds = args.rounds or (3 if args.quick else 10)
     horizon = args.horizon or (100_000 if args.quick else 1_000_000)
     runs = args.runs or (10 if args.quick else 50)
     torch.set_num_threads(1)
+    reports = {}
 
     rows = []
     peer_decisions = {"UCB1": 300, "Thompson": 300, "LinUCB": 60}
-    for name in () if args.skip_throughput else args.agents:
-        peer_n = peer_decisions[name]
-        r = throughput(name, args.instances, steps, rounds, peer_n // (3 if args.quick else 1))
-        rows.append(f"| {name} | {r['ours']:,.0f} | {1e6 / r['ours']:.3f} | {r['theirs']:,.0f} | "
-                    f"{1e6 / r['theirs']:.0f} | {r['ratio']:,.0f}x ({r['lo']:,.0f}-{r['hi']:,.0f}) |")
-        print(rows[-1], flush=True)
-    if rows:
-        print(f"\n### Decisions per second, K = {K} (LinUCB d = {DIM}), {args.instances} instances x {steps} steps, "
-              f"1 thread, {rounds} interleaved rounds\n")
-        print("| agent | rlblocks decisions/s | us/decision | mabwiser decisions/s | us/decision | ratio (min-max) |")
-        print("|---|---|---|---|---|---|")
-        print("\n".join(rows))
-    if args.skip_regret:
-        return
-    rows = []
-    for best in args.best_means:
-        for name in ("UCB1", "Thompson"):
-            mean, se, secs = regret(name, horizon, runs, best)
-            target = f"<= {TARGETS[name]:,.0f}: {'met' if mean <= TARGETS[name] else 'MISSED'}" \
-                if horizon == 1_000_000 else "n/a (T != 1e6)"
-            rows.append(f"| {name} | {best} vs {best - GAP:.1f} | {mean:,.1f} +- {se:.1f} | {target} | {secs:,.0f} |")
+    load = os.getloadavg()[0]
+    with _one_blas_thread():
+        for name in () if args.skip_throughput else args.agents:
+            peer_n = peer_decisions[name]
+            r = throughput(name, args.instances, steps, rounds, peer_n // (3 if args.quick else 1))
+            verdict = "met" if r["ratio"] >= RATIO_TARGET else f"short by {RATIO_TARGET / r['ratio']:.2f}x"
+            rows.append(f"| {name} | {r['ours']:,.0f} | {1e6 / r['ours']:.3f} | {r['theirs']:,.0f} | "
+                        f"{1e6 / r['theirs']:.0f} | {r['ratio']:,.0f}x ({r['lo']:,.0f}-{r['hi']:,.0f}) | "
+                        f">= {RATIO_TARGET:,.0f}x: {verdict} |")
             print(rows[-1], flush=True)
-    print(f"\n### Expected regret at T = {horizon:,}, K = {K} Bernoulli arms, gap {GAP}, {runs} runs (mean +- s.e.)\n")
-    print("| agent | means (best vs others) | regret | target | wall s |")
-    print("|---|---|---|---|---|")
-    print("\n".join(rows))
+    if rows:
+        reports["throughput"] = "\n".join([
+            f"Decisions per second, K = {K} (LinUCB d = {DIM}), {args.instances} instances x {steps:,} steps, "
+            f"torch {torch.__version__}, 1 torch thread (and 1 BLAS thread for mabwiser), {rounds} interleaved "
+            f"rounds, load average {load:.1f} -> {os.getloadavg()[0]:.1f} (`os.getloadavg`, 1 min).",
+            "",
+            "| agent | rlblocks decisions/s | us/decision | mabwiser decisions/s | us/decision | ratio median "
+            "(min-max) | target |",
+            "|---|---|---|---|---|---|---|",
+            *rows,
+        ])
+    if not args.skip_regret:
+        rows = []
+        for best in args.best_means:
+            for name in ("UCB1", "Thompson"):
+                mean, se, secs = regret(name, horizon, runs, best)
+                target = f"<= {TARGETS[name]:,.0f}: {'met' if mean <= TARGETS[name] else 'MISSED'}" \
+                    if horizon == 1_000_000 else "n/a (T != 1e6)"
+                rows.append(f"| {name} | {best} vs {best - GAP:.1f} | {mean:,.1f} +- {se:.1f} | {target} | "
+                            f"{secs:,.0f} |")
+                print(rows[-1], flush=True)
+        reports["regret"] = "\n".join([
+            f"Expected regret at T = {horizon:,}, K = {K} Bernoulli arms, gap {GAP}, {runs} runs (mean +- s.e.)",
+            "",
+            "| agent | means (best vs others) | regret | target | wall s |",
+            "|---|---|---|---|---|",
+            *rows,
+        ])
+    for report in reports.values():
+        print(f"\n{report}")
+    if args.update_results:
+        update_results(args.update_results, reports, sys.argv[1:] if argv is None else argv)
+    return reports
+
+
+def update_results(path: str, reports: dict[str, str], argv) -> None:
+    """Replace the blocks of ``reports`` (between their markers) in ``path``; a missing block is added at the end of
+    the HEADING section (the section is appended if missing). Text outside the markers is left alone."""
+    text = open(path).read() if os.path.exists(path) else "# Benchmark results\n"
+    cmd = " ".join(["python bench/bandits.py", *argv])
+    for part, report in reports.items():
+        begin, end = MARKERS[part]
+        block = f"{begin}\nCommand: `{cmd}`\n\n{report}\n{end}"
+        if begin in text and end in text:
+            text = text[: text.index(begin)] + block + text[text.index(end) + len(end):]
+        elif HEADING in text:  # at the end of the section: before the next "## " heading
+            at = text.index(HEADING) + len(HEADING)
+            nxt = text.find("\n## ", at)
+            nxt = len(text) if nxt < 0 else nxt
+            text = text[:nxt].rstrip("\n") + f"\n\n{block}\n" + text[nxt:]
+        else:
+            text = text.rstrip("\n") + f"\n\n{HEADING}\n\n{block}\n"
+    with open(path, "w") as f:
+        f.write(text)
 
 
 if __name__ == "__main__":

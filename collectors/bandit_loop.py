@@ -83,32 +83,52 @@ def run_bandit(env, agent, steps: int, *, record_every: int = 1, learn: bool = T
 def _run(env, agent, steps, record_every, learn, use_collector, progress) -> TensorDict:
     b, dev = tuple(env.batch_size), env.device
     n_rec = steps // record_every
-    records = torch.zeros((3, n_rec, *b), dtype=torch.float64, device=dev)
-    sums = torch.zeros((3, *b), dtype=torch.float64, device=dev)  # sums of mu*_t, mu_{a_t,t}, r_t
+    records = torch.zeros((n_rec, 3, *b), dtype=torch.float64, device=dev)  # running sums of mu*_t, mu_{a_t,t}, r_t
+    sums = torch.zeros((3, *b), dtype=torch.float64, device=dev)
     bar = tqdm(total=steps, desc=f"{type(agent).__name__}", disable=not (steps >= 100_000 if progress is None
                                                                          else progress))
     if use_collector:
         _collector_loop(env, agent, steps, record_every, learn, records, sums, bar)
     else:
-        env.reset()
-        tick = max(1, min(10_000, steps // 100))
-        for t in range(steps):
-            context = env.context
-            action = agent.select(context)
-            reward, chosen, optimal = env.pull(action)
-            if learn:
-                agent.observe(action, reward, context)
-            sums.add_(torch.stack((optimal, chosen, reward)))
-            if (t + 1) % record_every == 0:
-                records[:, (t + 1) // record_every - 1] = sums
-            if (t + 1) % tick == 0:
-                bar.update(tick)
+        _tensor_loop(env, agent, steps, record_every, learn, records, sums, bar)
     bar.close()
     step = torch.arange(1, n_rec + 1, device=dev) * record_every
-    records = torch.stack((records[0] - records[1], records[0] - records[2], records[2])).movedim(1, -1)
-    out = dict(zip(("regret", "realized_regret", "reward"), records.unbind(0), strict=True))
+    optimal, chosen, reward = records.movedim(0, -1).unbind(0)  # each [*B, N]
+    out = {"regret": optimal - chosen, "realized_regret": optimal - reward, "reward": reward}
     out["step"] = step.expand(*b, n_rec)
     return TensorDict(out, batch_size=(*b, n_rec), device=dev)
+
+
+def _tensor_loop(env, agent, steps, record_every, learn, records, sums, bar) -> None:
+    """The fast path: per round one ``select``, one ``pull``, one ``observe`` and one copy of (mu*, mu_a, r) into a
+    block of rounds; a block ends when full or at a recorded round, and is added to the float64 running sums with
+    one sum over its rounds."""
+    env.reset()
+    select, pull, observe = agent.select, env.pull, agent.observe
+    rows = max(1, min(steps, 256, (1 << 22) // (3 * max(1, math.prod(env.batch_size)))))  # at most 4M numbers
+    block = views = None
+    tick = max(1, min(10_000, steps // 100))
+    j = 0
+    for t in range(steps):
+        context = env.context
+        action = select(context)
+        reward, chosen, optimal = pull(action)
+        if learn:
+            observe(action, reward, context)
+        if block is None:  # in the dtype of what the env returns
+            dtype = torch.promote_types(torch.promote_types(optimal.dtype, chosen.dtype), reward.dtype)
+            block = torch.empty((rows, 3, *env.batch_size), dtype=dtype, device=sums.device)
+            views = block.unbind(0)
+        torch.stack((optimal, chosen, reward), out=views[j])
+        j += 1
+        recorded = (t + 1) % record_every == 0
+        if j == rows or recorded or t + 1 == steps:
+            sums.add_(block[:j].sum(0, dtype=sums.dtype))
+            if recorded:
+                records[(t + 1) // record_every - 1] = sums
+            j = 0
+        if (t + 1) % tick == 0:
+            bar.update(tick)
 
 
 def _collector_loop(env, agent, steps, record_every, learn, records, sums, bar) -> None:
@@ -127,7 +147,7 @@ def _collector_loop(env, agent, steps, record_every, learn, records, sums, bar) 
             optimal, chosen, reward = (nxt[k][..., 0, 0] for k in ("optimal_mean", "chosen_mean", "reward"))
             sums.add_(torch.stack((optimal, chosen, reward)))
             if (t + 1) % record_every == 0:
-                records[:, (t + 1) // record_every - 1] = sums
+                records[(t + 1) // record_every - 1] = sums
             bar.update(1)
     finally:
         collector.shutdown()

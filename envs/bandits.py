@@ -174,7 +174,7 @@ class BanditEnv(_BanditBase):
     def pull(self, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Pull ``action [*B]`` everywhere; returns ``(reward, chosen_mean, optimal_mean)``, each ``[*B]``."""
         a = self._check_action(action).unsqueeze(-1)
-        means, g = self.means, self._gen()
+        means, g = self._buffers["means"], self._gen()  # _buffers: Module.__getattr__ is slow in a hot loop
         chosen = means.gather(-1, a).squeeze(-1)
         if self.common_random_numbers:
             draw = torch.rand if self.distribution == "bernoulli" else torch.randn
@@ -183,7 +183,7 @@ class BanditEnv(_BanditBase):
                 chosen + self.noise_std * noise
         elif self.distribution == "bernoulli":  # faster than torch.bernoulli on CPU
             u = torch.rand(chosen.shape, generator=g, device=self.device, dtype=means.dtype)
-            reward = (u < chosen).to(means.dtype)
+            reward = torch.lt(u, chosen, out=u)  # 1{u < mu_a} written over u: one op, no bool temporary
         else:
             reward = torch.randn(chosen.shape, generator=g, device=self.device, dtype=means.dtype)
             reward = reward.mul_(self.noise_std).add_(chosen)
@@ -232,20 +232,22 @@ class ContextualBanditEnv(_BanditBase):
 
     @property
     def dim(self) -> int:
-        return self.theta.shape[-1]
+        return self._buffers["theta"].shape[-1]
 
     @property
     def context(self) -> Tensor:
-        return self._context
+        return self._buffers["_context"]
 
     def _new_context(self) -> None:
-        x = torch.randn((*self.batch_size, self.dim), generator=self._gen(), device=self.device, dtype=self.theta.dtype)
-        self._context = x / x.norm(dim=-1, keepdim=True) if self.context_distribution == "sphere" else x / self.dim**0.5
+        theta = self._buffers["theta"]
+        x = torch.randn((*self._shape, theta.shape[-1]), generator=self._gen(), device=theta.device, dtype=theta.dtype)
+        x = x / x.norm(dim=-1, keepdim=True) if self.context_distribution == "sphere" else x / theta.shape[-1]**0.5
+        self._buffers["_context"] = x
 
     def expected_rewards(self, context: Tensor | None = None) -> Tensor:
         """``mu_a = x^T theta_a`` for every arm, ``[*B, K]`` (at the current context unless one is given)."""
-        x = self._context if context is None else context
-        return (self.theta @ x.unsqueeze(-1)).squeeze(-1)
+        x = self._buffers["_context"] if context is None else context
+        return (self._buffers["theta"] @ x.unsqueeze(-1)).squeeze(-1)
 
     def pull(self, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Pull ``action [*B]`` at the current context; returns ``(reward, chosen_mean, optimal_mean)`` ``[*B]`` and
@@ -254,7 +256,7 @@ class ContextualBanditEnv(_BanditBase):
         mu = self.expected_rewards()
         chosen = mu.gather(-1, a).squeeze(-1)
         noise = torch.randn(chosen.shape, generator=self._gen(), device=self.device, dtype=chosen.dtype)
-        reward = chosen + self.noise_std * noise
+        reward = torch.add(chosen, noise, alpha=self.noise_std)
         optimal = mu.amax(-1)
         self._new_context()
         return reward, chosen, optimal

@@ -87,9 +87,10 @@ class BanditAgent(TensorDictModuleBase):
         self.in_keys = [self._keys.observation] if self.uses_context else []
         self.out_keys = [self._keys.action]
 
+    # Hot paths read buffers as self._buffers[name]: Module.__getattr__ costs ~2 us a lookup, a few % of a step.
     @property
     def device(self) -> torch.device:
-        return self.counts.device
+        return self._buffers["counts"].device
 
     def set_seed(self, seed: int | None) -> None:
         """Reseed the agent's generator (``None``: a seed drawn from torch's global RNG)."""
@@ -130,27 +131,30 @@ class BanditAgent(TensorDictModuleBase):
         return self.argmax(self.scores(context))
 
     def _check_step(self, action: Tensor, reward: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        b = tuple(self.batch_size)
-        if action.shape[: len(b)] != b or action.ndim > len(b) + 1 or tuple(reward.shape) != tuple(action.shape):
-            raise ValueError(f"observe takes action and reward both shaped [*B] = {b} (one step) or [*B, T] (T steps); "
-                             f"got action {tuple(action.shape)}, reward {tuple(reward.shape)}")
-        counts = self.counts
+        b, shape = self.batch_size, action.shape
+        if shape[: len(b)] != b or len(shape) > len(b) + 1 or reward.shape != shape:
+            raise ValueError(f"observe takes action and reward both shaped [*B] = {tuple(b)} (one step) or [*B, T] "
+                             f"(T steps); got action {tuple(shape)}, reward {tuple(reward.shape)}")
+        counts = self._buffers["counts"]
         a = action if action.dtype == torch.int64 and action.device == counts.device else \
             action.to(counts.device, torch.int64)
         if reward.dtype != counts.dtype or reward.device != counts.device:
             reward = reward.to(counts.device, counts.dtype)
-        index = a if a.ndim > len(b) else a.unsqueeze(-1)
+        index = a if len(shape) > len(b) else a.unsqueeze(-1)
         return a, index, reward.view(index.shape) if reward.is_contiguous() else reward.reshape(index.shape)
 
     def observe(self, action: Tensor, reward: Tensor, context: Tensor | None = None) -> None:
         """Record rewards: ``n_a += 1``, ``S_a += r`` for each (action, reward) pair, ``[*B]`` or ``[*B, T]``; the
         rounds observed so far, ``t = sum_a n_a`` (equal across instances), are the int ``plays``."""
-        _, index, r = self._check_step(action, reward)
-        if self._ones.shape != r.shape or self._ones.dtype != r.dtype or self._ones.device != r.device:
-            self._ones = torch.ones_like(r)
-        self.counts.scatter_add_(-1, index, self._ones)
-        self.sums.scatter_add_(-1, index, r)
-        self.plays += index.shape[-1]
+        self._count(*self._check_step(action, reward)[1:])
+
+    def _count(self, index: Tensor, r: Tensor) -> None:
+        ones = self._ones
+        if ones.shape != r.shape or ones.dtype != r.dtype or ones.device != r.device:
+            self._ones = ones = torch.ones_like(r)
+        self._buffers["counts"].scatter_add_(-1, index, ones)
+        self._buffers["sums"].scatter_add_(-1, index, r)
+        self.__dict__["plays"] += index.shape[-1]  # not Module.__setattr__ (~20 us with its checks)
 
     def get_extra_state(self) -> dict:
         return {"plays": self.plays}
@@ -229,8 +233,15 @@ class UCB1(BanditAgent):
         super().__init__(num_arms, batch_size, **kwargs)
         self.c = float(c)
 
-    def scores(self, context: Tensor | None = None) -> Tensor:
+    def _width(self) -> float:
         # t >= 2 inside the log only matters while some arm is unplayed, where n_a = 0 scores +inf anyway.
-        counts = self.counts
-        width = self.c * math.sqrt(2.0 * math.log(max(self.plays, 2)))
-        return (self.sums / counts.clamp_min(1)).add_(counts.rsqrt(), alpha=width)  # +inf where n_a = 0
+        return self.c * math.sqrt(2.0 * math.log(max(self.plays, 2)))
+
+    def scores(self, context: Tensor | None = None) -> Tensor:
+        counts, sums = self._buffers["counts"], self._buffers["sums"]
+        return (sums / counts.clamp_min(1)).add_(counts.rsqrt(), alpha=self._width())  # +inf where n_a = 0
+
+    def select(self, context: Tensor | None = None) -> Tensor:
+        # argmax_a S_a/n_a + w n_a^(-1/2) = argmax_a n_a^(-1/2) + (S_a/n_a) / w for w > 0: one fused op fewer.
+        counts, sums = self._buffers["counts"], self._buffers["sums"]
+        return self.argmax(torch.addcdiv(counts.rsqrt(), sums, counts.clamp_min(1), value=1.0 / self._width()))

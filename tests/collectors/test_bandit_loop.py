@@ -50,6 +50,30 @@ def test_collector_path_equals_tensor_loop(make):
     assert torch.allclose(fast["regret"], coll["regret"]) and torch.allclose(fast["reward"], coll["reward"])
 
 
+@pytest.mark.parametrize("record_every", [1, 7])
+def test_tensor_loop_equals_a_step_by_step_reference(record_every):
+    # run_bandit folds each block of rounds into the float64 running sums with one cumulative sum: the records equal
+    # a plain loop that adds (mu*, mu_a, r) every round, across block boundaries (600 rounds > the 256-round block).
+    steps = 600
+    fast_env, fast_agent = BanditEnv.with_gap(4, 0.2, (3,), seed=5), ThompsonSampling(4, (3,), seed=6)
+    m = run_bandit(fast_env, fast_agent, steps, record_every=record_every)
+    env, agent = BanditEnv.with_gap(4, 0.2, (3,), seed=5), ThompsonSampling(4, (3,), seed=6)
+    env.reset()
+    sums, recs = torch.zeros(3, 3, dtype=torch.float64), []
+    for t in range(steps):
+        a = agent.select()
+        r, chosen, optimal = env.pull(a)
+        agent.observe(a, r)
+        sums += torch.stack((optimal, chosen, r)).double()
+        if (t + 1) % record_every == 0:
+            recs.append(sums.clone())
+    ref = torch.stack(recs, -1)  # [3, B, N]
+    assert torch.equal(fast_agent.counts, agent.counts)
+    assert torch.allclose(m["regret"], ref[0] - ref[1], rtol=1e-12, atol=1e-9)
+    assert torch.allclose(m["reward"], ref[2], rtol=1e-12, atol=1e-9)
+    assert m["step"][0].tolist() == list(range(record_every, steps + 1, record_every))
+
+
 def test_learn_false_freezes_the_agent_and_errors():
     env = BanditEnv.with_gap(3, 0.2, (2,), seed=0)
     agent = UCB1(3, (2,))

@@ -103,6 +103,96 @@ def test_sample_beta_moments():
     assert torch.allclose(x.mean(0), mean, atol=0.005) and torch.allclose(x.var(0), var, rtol=0.05)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_sample_beta_cheng_matches_scipy(dtype):
+    # One call with a column per (a, b): BB with and without the swap (a > b), min(a, b) = 1 (BB's boundary, and
+    # a = b = 1 by continuity), large parameters (the float32 cancellation BB's test is written to avoid), and the
+    # Gamma fallback for min(a, b) < 1. Each column is tested against scipy's CDF.
+    stats = pytest.importorskip("scipy.stats")
+    ab = torch.tensor([[1.5, 1.5], [3.0, 1.01], [2.0, 10.0], [50.0, 50.0], [1.0, 1.0], [1.0, 7.0], [30.0, 1.0],
+                       [5000.0, 5000.0], [2e4, 3e5], [0.3, 40.0], [0.5, 0.5]], dtype=dtype)
+    n = 20_000
+    x = sample_beta(ab[:, 0].expand(n, -1), ab[:, 1].expand(n, -1), torch.Generator().manual_seed(3), method="cheng")
+    assert x.dtype == dtype and ((x >= 0) & (x <= 1)).all()
+    for k, (a, b) in enumerate(ab.tolist()):
+        p = stats.kstest(x[:, k].double().numpy(), stats.beta(a, b).cdf).pvalue
+        assert p > 1e-3, (a, b, p)  # fixed seed: a wrong law (e.g. a dropped swap) gives p ~ 0
+    again = sample_beta(ab[:, 0].expand(n, -1), ab[:, 1].expand(n, -1), torch.Generator().manual_seed(3),
+                        method="cheng")
+    assert torch.equal(x, again)
+    with pytest.raises(ValueError, match="cheng"):
+        sample_beta(ab[:, 0], ab[:, 1], method="inverse")
+
+
+@pytest.mark.parametrize("a, b", [(1.0, 1.0), (1.0, 3.0), (1.0, 1e5), (1.01, 1.01), (2.0, 2.0), (2.0, 500.0),
+                                  (700.0, 800.0)])
+def test_cheng_bb_envelope_dominates(a, b):
+    # Rejection is exact iff the acceptance probability exp(h(U1)) never exceeds 1, where
+    # h = gamma V - log 4 + alpha log(alpha / (b + W)) - 2 log U1 (Cheng 1978, BB with min(a, b) >= 1); it touches
+    # 1 at the mode. Checked on a grid of U1 spanning (0, 1) in float64, with BB's lambda (1 at a = b = 1).
+    alpha = a + b
+    lam = math.sqrt((alpha - 2) / (2 * a * b - alpha)) if alpha > 2 else 1.0
+    u = torch.cat((torch.logspace(-300, -1, 4000, dtype=torch.float64), torch.linspace(0.1, 0.9, 4000,
+                   dtype=torch.float64), 1 - torch.logspace(-1, -15, 4000, dtype=torch.float64)))
+    v = lam * torch.logit(u)
+    h = (a + 1 / lam) * v - math.log(4) + alpha * (math.log(alpha) - torch.log(b + a * torch.exp(v))) - 2 * u.log()
+    assert h.max().item() < 1e-9 and h.max().item() > -1e-3  # dominated, and tight (the envelope touches)
+
+
+def test_thompson_samplers_share_the_posterior_law():
+    # sampler="cheng" (default) and "gamma" draw theta_a from the same Beta posterior: compare their moments.
+    counts = torch.tensor([0.0, 3.0, 40.0, 9.0], dtype=torch.float64)
+    sums = torch.tensor([0.0, 1.0, 30.0, 9.0], dtype=torch.float64)
+    draws = []
+    for sampler in ("cheng", "gamma"):
+        agent = ThompsonSampling(4, (50_000,), sampler=sampler, seed=4, dtype=torch.float64)
+        agent.counts.copy_(counts), agent.sums.copy_(sums)
+        draws.append(agent.scores())
+    a, b = 1 + sums, 1 + counts - sums
+    mean, var = a / (a + b), a * b / ((a + b) ** 2 * (a + b + 1))
+    for theta in draws:
+        assert torch.allclose(theta.mean(0), mean, atol=4e-3) and torch.allclose(theta.var(0), var, rtol=0.05)
+    with pytest.raises(ValueError, match="sampler"):
+        ThompsonSampling(4, sampler="normal")
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_ucb1_select_equals_argmax_of_scores(dtype):
+    # select() maximises the index rescaled by 1/width (one fused op): same arms as argmax of scores().
+    g = torch.Generator().manual_seed(0)
+    agent = UCB1(6, (500,), dtype=dtype)
+    for _ in range(3):
+        agent.counts.copy_(torch.randint(0, 30, (500, 6), generator=g).to(dtype))
+        agent.counts[:100, 0] = 0  # unplayed arms score +inf
+        agent.sums.copy_(agent.counts * torch.rand(500, 6, generator=g, dtype=dtype)).round_()
+        agent.plays = int(agent.counts.sum(-1).max())
+        assert torch.equal(agent.select(), agent.scores().max(-1).indices)
+
+
+def test_linucb_float32_tracks_float64():
+    # float32 is exact enough: on the same stream of 1500 rank-one updates per instance the inverse stays close to
+    # the float64 one and the arms chosen agree at almost every step.
+    g = torch.Generator().manual_seed(1)
+    theta = torch.randn(32, 5, 6, generator=g, dtype=torch.float64)
+    agents = {dt: LinUCB(5, 6, (32,), dtype=dt) for dt in (torch.float32, torch.float64)}
+    agree = 0
+    for _ in range(1500):
+        x = torch.randn(32, 6, generator=g, dtype=torch.float64)
+        x = x / x.norm(dim=-1, keepdim=True)
+        acts = {dt: ag.select(x.to(dt)) for dt, ag in agents.items()}
+        agree += (acts[torch.float32] == acts[torch.float64]).float().mean().item()
+        a = acts[torch.float64]
+        r = (theta @ x.unsqueeze(-1)).squeeze(-1).gather(-1, a.unsqueeze(-1)).squeeze(-1)
+        r = r + 0.1 * torch.randn(32, generator=g, dtype=torch.float64)
+        for dt, ag in agents.items():
+            ag.observe(a, r.to(dt), x.to(dt))  # both learn from the float64 agent's arms
+    assert agree / 1500 > 0.99
+    lo, hi = agents[torch.float32], agents[torch.float64]
+    assert torch.allclose(lo.a_inv.double(), hi.a_inv, atol=1e-5) and torch.allclose(lo.theta.double(), hi.theta,
+                                                                                         atol=1e-4)
+    assert torch.allclose(hi.a_inv, hi.a_inv.transpose(-1, -2))  # the rank-one steps keep A^-1 exactly symmetric
+
+
 def test_sherman_morrison_equals_inverse():
     g = torch.Generator().manual_seed(0)
     a = torch.eye(4, dtype=torch.float64).expand(3, 4, 4) * 2
@@ -139,6 +229,14 @@ def test_linucb_is_ridge_regression():
     batch.update(TensorDict({"action": acts, "observation": xs, ("next", "reward"): rs.unsqueeze(-1)}, [2, 60]))
     assert torch.allclose(batch.a_inv, agent.a_inv) and torch.allclose(batch.theta, agent.theta)
     assert torch.equal(batch.counts, agent.counts)
+    # b is the sum of r x per arm; a_inv and theta are views of the state buffer, saved in state_dict
+    b_ref = torch.zeros(2, 3, 4, dtype=torch.float64).index_put_((torch.arange(2).unsqueeze(1).expand(2, 60), acts),
+                                                                  rs.unsqueeze(-1) * xs, accumulate=True)
+    assert torch.allclose(agent.b, b_ref, atol=1e-12)
+    clone = LinUCB(3, 4, (2,), alpha=0.5, l2=2.0, dtype=torch.float64)
+    clone.load_state_dict(agent.state_dict())
+    assert torch.equal(clone.a_inv, agent.a_inv) and torch.equal(clone.theta, agent.theta)
+    assert torch.equal(clone.scores(x_new), agent.scores(x_new))
 
 
 def _reward_stream(steps, batch, k, seed):
