@@ -29,6 +29,7 @@ from .maxent_irl_features import (
     discounted_episode_sums,
     episode_index,
     maxent_irl_loss,
+    projected_ascent_step,
 )
 
 __all__ = [
@@ -43,6 +44,7 @@ __all__ = [
     "maxent_irl_continuous",
     "maxent_irl_loss",
     "ppo_update",
+    "projected_ascent_step",
     "BCLoss",
     "FetchReachController",
     "LeRobotFormatError",

@@ -17,14 +17,23 @@ search):
    :class:`rlblocks.collectors.learned_reward.LearnedReward` transform writing ``r_theta`` as the reward, and
    improve the policy on it (e.g. :func:`ppo_update` around :class:`rlblocks.losses.PPOLoss`; its entropy bonus
    makes the policy approximately the MaxEnt-optimal one);
-2. outer step: ``theta <- theta + lr (mu_E - mu_pi)`` (Adam on the loss :func:`maxent_irl_loss`, optional L2
-   weight decay), with ``mu_E`` from the demonstrations and ``mu_pi`` from the last batch.
+2. outer step: ``theta <- theta + lr (mu_E - mu_pi)`` with ``mu_E`` from the demonstrations and ``mu_pi`` from the
+   last batch: either Adam on the loss :func:`maxent_irl_loss` (``reward_rule="adam"``), or the plain projected
+   gradient step :func:`~rlblocks.imitation.maxent_irl_features.projected_ascent_step` of the L2- / norm-ball-
+   regularised MaxEnt dual (``reward_rule="gradient"``), whose steps shrink with the gap instead of moving
+   noise-level weights by ``lr`` each time.
+
+The alternation is a two-player game (reward ascends the likelihood, policy ascends the reward) whose last iterate
+need not settle. ``keep_best=policy`` returns the iterate (policy and reward together) with the smallest feature
+gap ``||mu_E - mu_pi||``, a criterion computed from demonstrations and samples alone (the true reward is never
+read), as in apprenticeship learning's selection among iterates (Abbeel & Ng 2004, section 3).
 
 The pure math (episode sums, feature maps, the loss) lives in :mod:`rlblocks.imitation.maxent_irl_features`.
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable, Mapping
 
 import torch
@@ -32,7 +41,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
-from .maxent_irl_features import discounted_episode_sums, episode_index, maxent_irl_loss
+from .maxent_irl_features import discounted_episode_sums, episode_index, maxent_irl_loss, projected_ascent_step
 
 __all__ = ["as_episode_rows", "discounted_returns", "feature_expectations", "maxent_irl_continuous", "ppo_update"]
 
@@ -133,10 +142,24 @@ def _episode_stat(rows: TensorDictBase, done: Tensor, key: NestedKey, how: str) 
     return float(last.index_put_((episode[end],), x[end].float()).mean())
 
 
+def _gradient_step(params: list[Tensor], loss: Tensor, *, lr: float, weight_decay: float,
+                   max_norm: float | None) -> None:
+    """``projected_ascent_step`` on the parameters flattened into one vector, ascending ``-loss``."""
+    grads = torch.autograd.grad(loss, params, allow_unused=True)
+    flat = torch.cat([p.detach().reshape(-1) for p in params])
+    grad = torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1)
+                      for p, g in zip(params, grads, strict=True)])
+    new = projected_ascent_step(flat, -grad, lr=lr, weight_decay=weight_decay, max_norm=max_norm)
+    with torch.no_grad():
+        for p, v in zip(params, new.split([p.numel() for p in params]), strict=True):
+            p.copy_(v.view_as(p))
+
+
 def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, policy_update: Callable, *,
                           gamma: float = 0.99, iterations: int = 50, policy_steps: int = 1,
                           reward_optimizer: torch.optim.Optimizer | None = None, lr: float = 0.05,
-                          weight_decay: float = 0.0, features: Callable | None = None,
+                          weight_decay: float = 0.0, reward_rule: str = "adam", max_norm: float | None = None,
+                          keep_best: nn.Module | None = None, features: Callable | None = None,
                           importance_weights: bool = False, observation_key: NestedKey = "observation",
                           action_key: NestedKey = "action", done_key: NestedKey = ("next", "done"),
                           log_prob_key: NestedKey = "action_log_prob", true_reward_key: NestedKey | None = None,
@@ -153,7 +176,13 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
         policy_update: ``update(batch) -> {name: value}``, one policy-optimisation step (e.g. :func:`ppo_update`).
         gamma: the discount of the feature expectations (use the policy optimiser's).
         iterations: reward updates (outer loop). policy_steps: collected batches and policy updates per iteration.
-        reward_optimizer: default Adam(lr, weight_decay) over ``reward_model``'s parameters.
+        reward_optimizer: for ``reward_rule="adam"``; default Adam(lr, weight_decay) over ``reward_model``'s
+            parameters.
+        reward_rule: ``"adam"`` (default) or ``"gradient"``: :func:`projected_ascent_step` on all of the reward's
+            parameters as one vector, ``theta <- Proj_B(theta + lr (g - weight_decay theta))``, ``B = max_norm``.
+        max_norm: the radius of the ball of the ``"gradient"`` rule (default None: no projection).
+        keep_best: the policy module: at the end, it and ``reward_model`` are restored to the iterate with the
+            smallest ``feature_gap`` (flagged ``is_best`` in the metrics; the policy as it collected that batch).
         features: ``phi(observation, action)`` for the reported gap (default ``reward_model.features``).
         importance_weights: weight the policy's episodes by ``exp(R_theta - log q)``, ``log q`` the sum of
             ``log_prob_key`` (guided cost learning); default False (uniform: the gradient is ``mu_E - mu_pi``).
@@ -173,11 +202,18 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
     if getattr(collector, "reset_at_each_iter", True) is False:
         raise ValueError("the collector must reset at each batch (Collector(..., reset_at_each_iter=True)): feature "
                          "expectations count time from each episode's start")
+    if reward_rule not in ("adam", "gradient"):
+        raise ValueError(f"reward_rule must be 'adam' or 'gradient'; got {reward_rule!r}")
+    if reward_rule == "gradient" and reward_optimizer is not None:
+        raise ValueError("reward_rule='gradient' takes its own step: drop reward_optimizer= (or use 'adam')")
     features = getattr(reward_model, "features", None) if features is None else features
+    if keep_best is not None and features is None:
+        raise ValueError("keep_best selects by the feature gap: pass features= (the reward model has none)")
     keys = dict(observation_key=observation_key, action_key=action_key, done_key=done_key)
     params = [p for p in reward_model.parameters() if p.requires_grad]
-    if reward_optimizer is None:
+    if reward_optimizer is None and reward_rule == "adam":
         reward_optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
+    best = (float("inf"), -1, None, None)  # (gap, iteration, policy state, reward state)
     expert_rows, expert_done = as_episode_rows(demonstrations, done_key=done_key)
     expert_rows = expert_rows.select(*(k for k in (observation_key, action_key) if k in expert_rows.keys(True)))
     expert_rows.set(done_key, expert_done)
@@ -185,7 +221,7 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
     batches, history = iter(collector), []
     for i in range(iterations):
         policy_metrics = {}
-        for _ in range(policy_steps):
+        for step in range(policy_steps):
             try:
                 batch = next(batches)
             except StopIteration:
@@ -197,6 +233,8 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
                 stats["true_return"] = _episode_stat(rows, done, true_reward_key, "sum")
             if success_key is not None and success_key in rows.keys(True):
                 stats["success_rate"] = _episode_stat(rows, done, success_key, "last")
+            if keep_best is not None and step == policy_steps - 1:  # the policy that collected the gap's batch
+                policy_state = copy.deepcopy(keep_best.state_dict())
             policy_metrics = {f"policy/{k}": v for k, v in policy_update(batch).items()}
             collector.update_policy_weights_()
         # outer step on the last batch (collected by the policy before its last update)
@@ -209,19 +247,31 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
             lp = policy_rows.get(log_prob_key).reshape(*done.shape, -1).sum(-1)
             log_q = discounted_episode_sums(lp.unsqueeze(-1), done, 1.0).squeeze(-1)
         loss = maxent_irl_loss(r_e, r_pi, log_q)
-        reward_optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        reward_optimizer.step()
+        reward_state = copy.deepcopy(reward_model.state_dict()) if keep_best is not None else None
+        if reward_rule == "adam":
+            reward_optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            reward_optimizer.step()
+        else:
+            _gradient_step(params, loss, lr=lr, weight_decay=weight_decay, max_norm=max_norm)
         m = {"irl_loss": float(loss.detach()), "policy_learned_return": float(r_pi.detach().mean()),
              "expert_learned_return": float(r_e.detach().mean()), **stats, **policy_metrics}
         if mu_e is not None:
             with torch.no_grad():
                 gap = mu_e - feature_expectations(policy_rows, features, gamma=gamma, **keys)
             m.update(feature_gap=float(gap.norm()), feature_gap_inf=float(gap.abs().max()))
+            if keep_best is not None and m["feature_gap"] < best[0]:
+                best = (m["feature_gap"], i, policy_state, reward_state)
         m["reward_norm"] = float(torch.sqrt(sum((p.detach() ** 2).sum() for p in params)))
         history.append(m)
         if callback is not None:
             callback(i, m)
+    if keep_best is not None:
+        keep_best.load_state_dict(best[2])
+        reward_model.load_state_dict(best[3])
+        collector.update_policy_weights_()
+        for i, m in enumerate(history):
+            m["is_best"] = float(i == best[1])
     names = sorted({k for m in history for k in m})
     return TensorDict({k: torch.tensor([m.get(k, float("nan")) for m in history]) for k in names},
                       batch_size=[len(history)])

@@ -30,7 +30,7 @@ import torch
 from torch import Tensor, nn
 
 __all__ = ["LinearReward", "QuadraticFeatures", "RBFFeatures", "StateActionFeatures", "discounted_episode_sums",
-           "episode_index", "maxent_irl_loss"]
+           "episode_index", "maxent_irl_loss", "projected_ascent_step"]
 
 
 def episode_index(done: Tensor) -> tuple[Tensor, Tensor, int]:
@@ -88,6 +88,29 @@ def maxent_irl_loss(expert_returns: Tensor, policy_returns: Tensor, policy_log_q
                          f"{tuple(policy_returns.shape)}")
     log_z = torch.logsumexp(policy_returns - policy_log_q.detach(), 0) - math.log(len(policy_returns))
     return log_z - expert_returns.mean()
+
+
+def projected_ascent_step(theta: Tensor, grad: Tensor, *, lr: float, weight_decay: float = 0.0,
+                          max_norm: float | None = None) -> Tensor:
+    """One step of projected gradient ascent on the L2-regularised MaxEnt log-likelihood (returns the new theta):
+
+        theta' = Proj_{||theta|| <= B} (theta + lr (g - lambda theta)),    Proj(v) = v min(1, B / ||v||),
+
+    with ``g = dL/dtheta`` (``= mu_E - mu_pi`` for a linear reward), ``lambda = weight_decay`` and ``B = max_norm``
+    (None: no projection). The penalty ``-lambda/2 ||theta||^2`` and the ball ``||theta|| <= B`` are the two forms of
+    the norm-regularised MaxEnt dual (Dudik, Phillips & Schapire 2007, "Maximum Entropy Density Estimation with
+    Generalized Regularization"; for IRL, the relaxed feature matching ``||mu_E - mu_pi|| <= eps``). Unlike Adam,
+    whose per-coordinate normalisation moves every weight by about ``lr`` per step even where the gap is sampling
+    noise, the plain step is proportional to the gap, so it slows down as the feature expectations match.
+    """
+    if theta.shape != grad.shape:
+        raise ValueError(f"theta {tuple(theta.shape)} and grad {tuple(grad.shape)} must have one shape")
+    if lr <= 0 or weight_decay < 0 or (max_norm is not None and max_norm <= 0):
+        raise ValueError(f"need lr > 0, weight_decay >= 0, max_norm > 0 or None; got {lr}, {weight_decay}, {max_norm}")
+    new = theta + lr * (grad - weight_decay * theta)
+    if max_norm is not None:
+        new = new * torch.clamp(max_norm / new.norm().clamp_min(1e-12), max=1.0)
+    return new
 
 
 class RBFFeatures(nn.Module):

@@ -7,15 +7,19 @@ map), ``continuing_task=True`` (the ball may stay at the goal; the env pays 1 pe
 ``--max-steps`` steps per episode. Continuous MaxEnt IRL (``maxent_irl_continuous``; Ziebart et al. 2008, Finn et
 al. 2016) fits a linear reward on normalised RBF features of the ball's (x, y); the inner loop is PPO
 (``rlblocks.losses.PPOLoss``) on the learned reward, which a ``LearnedReward`` transform writes into the
-collector's env (the env's own reward kept as ``true_reward``, never trained on). Reports the feature-expectation
-gap over iterations and the success rate (at the goal at the episode's end) and true return of the IRL policy
-against the expert's; CSV log, a PNG of the learned reward over the maze next to the true goal, and the curves.
+collector's env (the env's own reward kept as ``true_reward``, never trained on). The actor is warm-started by BC
+on the same demonstrations (``--bc-steps``, 0 to start from scratch), the reward takes plain gradient steps
+``theta += lr (mu_E - mu_pi)`` (``--reward-rule gradient``; optional L2 / norm ball) and the iterate with the
+smallest feature gap is returned (``--keep-best``; a data-only criterion). Reports the feature-expectation gap over
+iterations and the success rate (at the goal at the episode's end) and true return of the BC start, the IRL
+policy and the expert; CSV log, a PNG of the learned reward over the maze next to the true goal, and the curves.
 
-    rlblocks run maxent-irl-pointmaze --iterations 60 --eval-episodes 20
+    rlblocks run maxent-irl-pointmaze --seed 1 --eval-episodes 20
 """
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,10 +46,16 @@ class Config:
     iterations: int = field(default=40, metadata={"help": "reward updates (outer loop)"})
     policy_steps: int = field(default=2, metadata={"help": "PPO batches per reward update (inner loop)"})
     episodes_per_batch: int = field(default=4, metadata={"help": "whole episodes per collected batch"})
-    reward_lr: float = field(default=0.05, metadata={"help": "Adam learning rate of the reward weights"})
+    reward_rule: str = field(default="gradient", metadata={"help": "reward step: 'adam' or 'gradient' (projected)"})
+    reward_lr: float = field(default=0.05, metadata={"help": "step size of the reward weights"})
+    reward_l2: float = field(default=0.0, metadata={"help": "L2 penalty on the reward weights (weight decay)"})
+    reward_max_norm: float = field(default=0.0, metadata={"help": "radius of the reward-weight ball (0: none)"})
+    keep_best: bool = field(default=True, metadata={"help": "return the iterate with the smallest feature gap"})
+    bc_steps: int = field(default=2000, metadata={"help": "BC warm start of the actor on the demos (0: none)"})
+    bc_lr: float = field(default=3e-3, metadata={"help": "Adam learning rate of the BC warm start"})
     rbf_grid: int = field(default=7, metadata={"help": "RBF centres per axis over the maze's free area"})
     gamma: float = field(default=0.99, metadata={"help": "discount (feature expectations and PPO)"})
-    lr: float = field(default=1e-3, metadata={"help": "PPO Adam learning rate"})
+    lr: float = field(default=3e-4, metadata={"help": "PPO Adam learning rate"})
     epochs: int = field(default=5, metadata={"help": "PPO epochs per batch"})
     minibatch_size: int = field(default=100, metadata={"help": "PPO minibatch size"})
     entropy_coeff: float = field(default=1e-3, metadata={"help": "PPO entropy bonus (the MaxEnt policy's entropy)"})
@@ -114,6 +124,20 @@ def ensure_demos(cfg: Config, out: Path) -> Path:
     return root
 
 
+def reward_map(reward, cfg: Config, n: int = 101):
+    """The learned reward on an ``n x n`` grid over the maze's (x, y) plane, NaN in walls: ``(xx, yy, r)``."""
+    xs = torch.linspace(-2.5, 2.5, n)
+    xx, yy = torch.meshgrid(xs, xs, indexing="xy")
+    obs = torch.zeros(*xx.shape, 6)
+    obs[..., 0], obs[..., 1] = xx, yy
+    with torch.no_grad():
+        r = reward(obs, torch.zeros(*xx.shape, 2))
+    wall = torch.tensor([[c == 1 for c in row] for row in maze_map(cfg.start, cfg.goal)])
+    i = ((2.5 - yy) // 1).long().clamp(0, 4)
+    j = ((xx + 2.5) // 1).long().clamp(0, 4)
+    return xx, yy, torch.where(wall[i, j], torch.nan, r)
+
+
 def plot(reward, cfg: Config, metrics, path: Path, title: str) -> Path:
     """Left: the learned reward over the maze's (x, y) plane (walls grey, true goal starred); right: the curves."""
     import matplotlib
@@ -121,17 +145,7 @@ def plot(reward, cfg: Config, metrics, path: Path, title: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    m = maze_map(cfg.start, cfg.goal)
-    xs = torch.linspace(-2.5, 2.5, 101)
-    xx, yy = torch.meshgrid(xs, xs, indexing="xy")
-    obs = torch.zeros(*xx.shape, 6)
-    obs[..., 0], obs[..., 1] = xx, yy
-    with torch.no_grad():
-        r = reward(obs, torch.zeros(*xx.shape, 2))
-    wall = torch.tensor([[c == 1 for c in row] for row in m])
-    i = ((2.5 - yy) // 1).long().clamp(0, 4)
-    j = ((xx + 2.5) // 1).long().clamp(0, 4)
-    r = torch.where(wall[i, j], torch.nan, r)
+    _, _, r = reward_map(reward, cfg)
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.5))
     im = ax.imshow(r.numpy(), origin="lower", extent=(-2.5, 2.5, -2.5, 2.5), cmap="viridis")
     fig.colorbar(im, ax=ax, fraction=0.04)
@@ -181,6 +195,16 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
                                       cfg.hidden)
     with torch.no_grad():
         actor(env.reset()), critic(env.reset())
+    if cfg.bc_steps:
+        from rlblocks.imitation import train_bc
+
+        train_bc(actor, demos, steps=cfg.bc_steps, batch_size=256, lr=cfg.bc_lr, progress=False)
+        if cfg.eval_episodes:
+            eval_env = make_env(cfg, cfg.seed + 1)
+            ev = evaluate_policy(eval_env, actor, episodes=cfg.eval_episodes, max_steps=cfg.max_steps)
+            bc_success = ev["success"].float().mean().item()
+            eval_env.close()
+            print(f"{prog}: BC warm start ({cfg.bc_steps} steps): success {bc_success:.0%}")
     loss = PPOLoss(actor, critic, entropy_coeff=cfg.entropy_coeff, functional=False)
     loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=0.95)
     update = ppo_update(loss, torch.optim.Adam(loss.parameters(), lr=cfg.lr), epochs=cfg.epochs,
@@ -191,16 +215,22 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
     logger = CSVLogger(exp_name="maxent-irl-pointmaze", log_dir=str(out))
     bar = tqdm(total=cfg.iterations, desc=prog, unit="it")
 
+    last_actor = copy.deepcopy(actor)
+
     def log(i, m):
         for key, value in m.items():
             logger.log_scalar(key.replace("/", "_"), value, step=i + 1)
         bar.set_postfix(gap=f"{m['feature_gap']:.3f}", success=f"{m.get('success_rate', float('nan')):.2f}")
         bar.update(1)
+        if i == cfg.iterations - 1:  # the last iterate, evaluated beside the selected one
+            last_actor.load_state_dict(actor.state_dict())
 
     print(f"{prog}: {n_demos} demonstrations ({len(demos)} frames) from {root}")
     start = time.perf_counter()
     metrics = maxent_irl_continuous(collector, reward, demos, update, gamma=cfg.gamma, iterations=cfg.iterations,
-                                    policy_steps=cfg.policy_steps, lr=cfg.reward_lr,
+                                    policy_steps=cfg.policy_steps, lr=cfg.reward_lr, reward_rule=cfg.reward_rule,
+                                    weight_decay=cfg.reward_l2, max_norm=cfg.reward_max_norm or None,
+                                    keep_best=actor if cfg.keep_best else None,
                                     true_reward_key=("next", "true_reward"), callback=log)
     seconds = time.perf_counter() - start
     bar.close()
@@ -210,14 +240,26 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
         cells = [[int(v) for v in c.split(",")] for c in (cfg.goal, cfg.start)]
         xy = torch.tensor([[j - 2.0, 2.0 - i] for i, j in cells])
         r_goal, r_start = reward(torch.cat([xy, torch.zeros(2, 4)], -1)).tolist()
+    xx, yy, r = reward_map(reward, cfg)  # where the learned reward peaks, against the goal cell's centre
+    k = int(torch.nan_to_num(r, nan=-float("inf")).argmax())
+    peak = torch.stack([xx.reshape(-1)[k], yy.reshape(-1)[k]])
     summary = {"demos": n_demos, "seconds": seconds, "iterations": cfg.iterations,
                "frames": cfg.iterations * cfg.policy_steps * cfg.episodes_per_batch * cfg.max_steps,
                "feature_gap_first": float(gap[0]), "feature_gap_last": float(gap[-3:].mean()),
                "train_success_last": float(metrics["success_rate"][-3:].mean()), "reward_goal": r_goal,
-               "reward_start": r_start}
+               "reward_start": r_start, "reward_peak_xy": peak.tolist(),
+               "reward_peak_to_goal": float((peak - xy[0]).norm()),
+               "expert_learned_return": float(metrics["expert_learned_return"][-1]),
+               "policy_learned_return": float(metrics["policy_learned_return"][-1])}
+    if cfg.bc_steps and cfg.eval_episodes:
+        summary["bc_success_rate"] = bc_success
+    if cfg.keep_best:
+        summary["best_iteration"] = int(metrics["is_best"].argmax()) + 1
+        summary["feature_gap_best"] = float(gap[metrics["is_best"].bool()].squeeze())
     if cfg.eval_episodes:
         eval_env = make_env(cfg, cfg.seed + 1)
-        for name, policy in (("irl", actor), ("expert", pointmaze_expert(eval_env))):
+        runs = (("irl", actor), ("irl_last", last_actor), ("expert", pointmaze_expert(eval_env)))
+        for name, policy in runs[:1] + runs[1 + (not cfg.keep_best):]:
             ev = evaluate_policy(eval_env, policy, episodes=cfg.eval_episodes, max_steps=cfg.max_steps)
             summary[f"{name}_success_rate"] = ev["success"].float().mean().item()
             summary[f"{name}_return"] = ev["return"].float().mean().item()

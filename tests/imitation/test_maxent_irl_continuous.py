@@ -1,5 +1,6 @@
 """Continuous MaxEnt IRL: episode sums against hand loops, the gradient identity, and the outer loop on a 1-D task."""
 
+import copy
 from pathlib import Path
 
 import pytest
@@ -22,6 +23,7 @@ from rlblocks.imitation.maxent_irl_features import (
     discounted_episode_sums,
     episode_index,
     maxent_irl_loss,
+    projected_ascent_step,
 )
 
 REACH = Path(__file__).resolve().parents[1] / "data" / "lerobot" / "reach"  # 20 episodes x 50 frames, 13-dim state
@@ -201,3 +203,63 @@ def test_outer_loop_rejects_a_collector_that_does_not_reset():
     with pytest.raises(RuntimeError, match="total_frames"):
         maxent_irl_continuous(collector, reward, demos, update, iterations=2)
     collector.shutdown()
+
+
+def test_projected_ascent_step_is_its_formula():
+    g = torch.Generator().manual_seed(4)
+    theta, grad = torch.randn(6, generator=g, dtype=torch.float64), torch.randn(6, generator=g, dtype=torch.float64)
+    # no penalty, no ball: plain ascent theta + lr g
+    torch.testing.assert_close(projected_ascent_step(theta, grad, lr=0.3), theta + 0.3 * grad)
+    # the L2 penalty: theta + lr (g - lambda theta); its fixed point is theta = g / lambda
+    torch.testing.assert_close(projected_ascent_step(theta, grad, lr=0.3, weight_decay=0.5),
+                               0.85 * theta + 0.3 * grad)
+    torch.testing.assert_close(projected_ascent_step(grad / 0.5, grad, lr=0.3, weight_decay=0.5), grad / 0.5)
+    # the ball: outside it, the unprojected point scaled back onto the sphere; inside it, unchanged
+    free = theta + 0.3 * grad
+    out = projected_ascent_step(theta, grad, lr=0.3, max_norm=0.5 * float(free.norm()))
+    torch.testing.assert_close(out, 0.5 * free)
+    torch.testing.assert_close(projected_ascent_step(theta, grad, lr=0.3, max_norm=2 * float(free.norm())), free)
+    with pytest.raises(ValueError, match="lr > 0"):
+        projected_ascent_step(theta, grad, lr=0.0)
+
+
+def _short_run(best: bool = False, **kwargs):
+    from torchrl.collectors import Collector
+
+    torch.manual_seed(5)
+    env, actor, reward, demos, update = _lq_setup(7, rows=4, horizon=10)
+    collector = Collector(env, actor, frames_per_batch=4 * 10, total_frames=-1, reset_at_each_iter=True)
+    states = [(copy.deepcopy(actor.state_dict()), reward.theta.detach().clone())]  # before iteration 0
+
+    def record(i, m):
+        states.append((copy.deepcopy(actor.state_dict()), reward.theta.detach().clone()))
+
+    m = maxent_irl_continuous(collector, reward, demos, update, gamma=0.9, callback=record,
+                              keep_best=actor if best else None, **kwargs)
+    collector.shutdown()
+    return m, actor, reward, states
+
+
+def test_gradient_rule_steps_by_lr_times_the_gap_and_stays_in_the_ball():
+    m, _, reward, _ = _short_run(iterations=1, lr=0.2, reward_rule="gradient")
+    # from theta = 0 one step is lr (mu_E - mu_pi): its norm is lr times the reported gap (Adam's would be
+    # lr sqrt(F) whatever the gap)
+    torch.testing.assert_close(m["reward_norm"][0], 0.2 * m["feature_gap"][0])
+    m, _, reward, _ = _short_run(iterations=3, lr=0.2, reward_rule="gradient", max_norm=0.05)
+    assert m["feature_gap"][0] * 0.2 > 0.05  # the first step would leave the ball
+    torch.testing.assert_close(m["reward_norm"], torch.full((3,), 0.05, dtype=m["reward_norm"].dtype))
+    with pytest.raises(ValueError, match="reward_rule"):
+        _short_run(iterations=1, reward_rule="sgd")
+
+
+def test_keep_best_restores_the_policy_and_reward_of_the_min_gap_iterate():
+    m, actor, reward, states = _short_run(best=True, iterations=5, lr=0.2, reward_rule="gradient")
+    gap, flag = m["feature_gap"], m["is_best"]
+    best = int(gap.argmin())
+    assert flag.sum() == 1 and int(flag.argmax()) == best
+    # iteration i's batch was collected by the policy left by iteration i - 1, scored by the reward before step i
+    policy_state, theta = states[best]
+    for k, v in actor.state_dict().items():
+        torch.testing.assert_close(v, policy_state[k])
+    torch.testing.assert_close(reward.theta.detach(), theta)
+    assert not torch.equal(reward.theta.detach(), states[-1][1])  # not left at the last iterate
