@@ -75,7 +75,8 @@ def _episodes(mdp, pi, num: int, gen: torch.Generator, max_len: int = 120) -> Te
     return td, flat["episode"]
 
 
-def _check_convergence(baseline: bool, batches: int, episodes: int, power: float) -> None:
+def _estimate(baseline: bool, batches: int, episodes: int):
+    """The exact policy gradient and the mean and standard error of ``batches`` REINFORCE estimates."""
     mdp = random_mdp(S, A, gamma=GAMMA, seed=0, dtype=torch.float64)
     theta = torch.randn(S, A, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     exact = _exact_policy_gradient(mdp, theta)
@@ -94,20 +95,22 @@ def _check_convergence(baseline: bool, batches: int, episodes: int, power: float
     est = torch.stack(
         [-torch.autograd.grad(sums[k], [weight], retain_graph=True)[0].T / episodes for k in range(batches)]
     )
-    mean, se = est.mean(0), est.std(0) / batches**0.5
-    assert se.max() < power * exact.abs().max(), "the Monte Carlo budget is too small for the test to have power"
-    assert ((mean - exact).abs() <= 4 * se).all(), f"{mean} vs exact {exact} (se {se})"
+    return exact, est.mean(0), est.std(0) / batches**0.5
 
 
 @pytest.mark.parametrize("baseline", [False, True])
 def test_gradient_estimate_converges_to_the_exact_policy_gradient(baseline):
-    _check_convergence(baseline, batches=20, episodes=1000, power=0.15)
+    exact, mean, se = _estimate(baseline, batches=20, episodes=1000)
+    assert se.max() < 0.15 * exact.abs().max(), "the Monte Carlo budget is too small for the test to have power"
+    assert ((mean - exact).abs() <= 4 * se).all(), f"{mean} vs exact {exact} (se {se})"
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("baseline", [False, True])
 def test_gradient_estimate_converges_to_the_exact_policy_gradient_tightly(baseline):
-    _check_convergence(baseline, batches=40, episodes=10_000, power=0.03)
+    exact, mean, se = _estimate(baseline, batches=40, episodes=10_000)
+    assert se.max() < 0.03 * exact.abs().max(), "the Monte Carlo budget is too small for the test to have power"
+    assert ((mean - exact).abs() <= 4 * se).all(), f"{mean} vs exact {exact} (se {se})"
 
 
 def _two_episodes():
