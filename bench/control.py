@@ -301,16 +301,11 @@ def main(argv=None) -> str:
 
 
 def update_results(path: str, report: str, argv) -> None:
-    """Replace this bench's block (between its markers) in ``path``, or append a HEADING section holding it."""
+    """Replace this bench's block (between its markers) in ``path``; see ``_results.write_block``."""
+    from _results import write_block
+
     cmd = "python bench/control.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    block = f"{BEGIN}\nCommand: `{cmd.strip()}`\n\n{report}\n{END}"
-    text = open(path).read() if os.path.exists(path) else "# Benchmark results\n"
-    if BEGIN in text and END in text:
-        text = text[: text.index(BEGIN)] + block + text[text.index(END) + len(END):]
-    else:
-        text = text.rstrip("\n") + f"\n\n{HEADING}\n\n{block}\n"
-    with open(path, "w") as f:
-        f.write(text)
+    write_block(path, begin=BEGIN, end=END, heading=HEADING, command=cmd, report=report)
 
 
 if __name__ == "__main__":

@@ -185,20 +185,11 @@ def report(results: dict, args) -> str:
 
 
 def update_results(path: str, text: str, argv) -> None:
-    """Replace the generated block of ``path`` (between the markers), or append the section; the rest of the file
-    (other sections, notes) is left alone."""
-    doc = open(path).read() if os.path.exists(path) else "# Benchmark results\n"
+    """Replace this bench's block (between its markers) in ``path``; see ``_results.write_block``."""
+    from _results import write_block
+
     cmd = "python bench/policy_gradient.py " + " ".join(argv)
-    block = f"{BEGIN}\nCommand: `{cmd.strip()}`\n\n{text}\n{END}"
-    if BEGIN in doc and END in doc:
-        doc = doc[: doc.index(BEGIN)] + block + doc[doc.index(END) + len(END):]
-    elif HEADING in doc:
-        at = doc.index(HEADING) + len(HEADING)
-        doc = doc[:at] + "\n\n" + block + doc[at:]
-    else:
-        doc = doc.rstrip("\n") + f"\n\n{HEADING}\n\n{block}\n"
-    with open(path, "w") as f:
-        f.write(doc)
+    write_block(path, begin=BEGIN, end=END, heading=HEADING, command=cmd, report=text)
 
 
 def main(argv=None) -> str:

@@ -285,20 +285,14 @@ def main(argv=None) -> str:
 
 
 def update_results(path: str, report: str, argv) -> None:
-    """Replace the generated block (between the BEGIN/END markers) of ``path``, or append a new HEADING
-    section holding it; the text around the block (notes, other sections) is left alone."""
-    text = open(path).read() if os.path.exists(path) else "# Benchmark results\n"
+    """Replace this bench's block (between its markers) in ``path``; see ``_results.write_block``."""
+    from _results import write_block
+
     args = list(sys.argv[1:] if argv is None else argv)
     if "--out" in args:  # a scratch copy is not part of the command that reproduces the table
         del args[args.index("--out"): args.index("--out") + 2]
     cmd = "python bench/tabular.py " + " ".join(args)
-    block = f"{BEGIN}\nCommand: `{cmd.strip()}`\n\n{report}\n{END}"
-    if BEGIN in text and END in text:
-        text = text[: text.index(BEGIN)] + block + text[text.index(END) + len(END):]
-    else:
-        text = text.rstrip("\n") + f"\n\n{HEADING}\n\n{block}\n"
-    with open(path, "w") as f:
-        f.write(text)
+    write_block(path, begin=BEGIN, end=END, heading=HEADING, command=cmd, report=report)
 
 
 if __name__ == "__main__":
