@@ -47,8 +47,9 @@ MARKERS = {part: (f"<!-- bench/bandits.py {part}: begin -->", f"<!-- bench/bandi
 
 
 def _ours(name: str, instances: int, seed: int):
-    if name == "LinUCB":
-        return ContextualBanditEnv.random(K, DIM, (instances,), seed=seed), LinUCB(K, DIM, (instances,), seed=seed)
+    if name.startswith("LinUCB"):  # "LinUCB": compiled kernels; "LinUCB eager": without torch.compile
+        agent = LinUCB(K, DIM, (instances,), seed=seed, compile=name == "LinUCB")
+        return ContextualBanditEnv.random(K, DIM, (instances,), seed=seed), agent
     env = BanditEnv.with_gap(K, GAP, (instances,), seed=seed)
     return env, (UCB1 if name == "UCB1" else ThompsonSampling)(K, (instances,), seed=seed)
 
@@ -56,6 +57,7 @@ def _ours(name: str, instances: int, seed: int):
 def _mabwiser(name: str, seed: int):
     from mabwiser.mab import MAB, LearningPolicy
 
+    name = name.split()[0]
     policy = {"UCB1": LearningPolicy.UCB1(alpha=1.0), "Thompson": LearningPolicy.ThompsonSampling(),
               "LinUCB": LearningPolicy.LinUCB(alpha=1.0)}[name]
     rng = np.random.default_rng(seed)
@@ -93,7 +95,7 @@ def _mabwiser(name: str, seed: int):
 def throughput(name: str, instances: int, steps: int, rounds: int, peer_decisions: int) -> dict:
     env, agent = _ours(name, instances, seed=0)
     peer = _mabwiser(name, seed=0)
-    run_bandit(env, agent, 20, progress=False)  # warm-up
+    run_bandit(env, agent, 20, progress=False)  # warm-up (and compilation, for the compiled agents)
     peer(5)
     ours, theirs = [], []
     for _ in range(rounds):
@@ -134,7 +136,10 @@ def main(argv=None) -> dict[str, str]:
     parser.add_argument("--best-means", type=float, nargs="+", default=[0.5], help="best arm means to test")
     parser.add_argument("--skip-regret", action="store_true")
     parser.add_argument("--skip-throughput", action="store_true")
-    parser.add_argument("--agents", nargs="+", default=["UCB1", "Thompson", "LinUCB"], help="throughput agents")
+    parser.add_argument("--agents", nargs="+", default=["UCB1", "Thompson", "LinUCB", "LinUCB eager"],
+                        help="throughput agents ('LinUCB' runs compile=True, 'LinUCB eager' compile=False)")
+    parser.add_argument("--regret-agents", nargs="+", default=["UCB1", "Thompson"], help="regret agents")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the regret runs (env and agent)")
     parser.add_argument("--update-results", default=None, metavar="FILE",
                         help="rewrite this bench's blocks (between its markers) in FILE, e.g. bench/RESULTS.md")
     args = parser.parse_args(argv)
@@ -146,7 +151,7 @@ def main(argv=None) -> dict[str, str]:
     reports = {}
 
     rows = []
-    peer_decisions = {"UCB1": 300, "Thompson": 300, "LinUCB": 60}
+    peer_decisions = {"UCB1": 300, "Thompson": 300, "LinUCB": 60, "LinUCB eager": 60}
     load = os.getloadavg()[0]
     with _one_blas_thread():
         for name in () if args.skip_throughput else args.agents:
@@ -171,15 +176,16 @@ def main(argv=None) -> dict[str, str]:
     if not args.skip_regret:
         rows = []
         for best in args.best_means:
-            for name in ("UCB1", "Thompson"):
-                mean, se, secs = regret(name, horizon, runs, best)
+            for name in args.regret_agents:
+                mean, se, secs = regret(name, horizon, runs, best, args.seed)
                 target = f"<= {TARGETS[name]:,.0f}: {'met' if mean <= TARGETS[name] else 'MISSED'}" \
                     if horizon == 1_000_000 else "n/a (T != 1e6)"
                 rows.append(f"| {name} | {best} vs {best - GAP:.1f} | {mean:,.1f} +- {se:.1f} | {target} | "
                             f"{secs:,.0f} |")
                 print(rows[-1], flush=True)
         reports["regret"] = "\n".join([
-            f"Expected regret at T = {horizon:,}, K = {K} Bernoulli arms, gap {GAP}, {runs} runs (mean +- s.e.)",
+            f"Expected regret at T = {horizon:,}, K = {K} Bernoulli arms, gap {GAP}, {runs} runs (mean +- s.e.), "
+            f"seed {args.seed}",
             "",
             "| agent | means (best vs others) | regret | target | wall s |",
             "|---|---|---|---|---|",

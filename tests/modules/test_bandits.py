@@ -1,6 +1,7 @@
 """Bandit agents: hand-computed indices and posteriors, samplers, LinUCB algebra, batched == loop, UCB1 == mabwiser."""
 
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -259,6 +260,64 @@ def test_batched_equals_loop(make):
             assert ab.item() == a[b].item()
             agent.observe(ab, table[t, b, ab])
     assert all(torch.equal(s.counts, batched.counts[b]) for b, s in enumerate(singles))
+
+
+def test_linucb_reuses_the_scored_products_exactly():
+    """observe() after select() on the very same context reuses A^-1 x and x^T theta from the scores; the state must
+    equal an agent that recomputes them (context passed as a copy) and the ridge solution."""
+    g = torch.Generator().manual_seed(3)
+    reuse, fresh = (LinUCB(4, 5, (3,), dtype=torch.float64) for _ in range(2))
+    xs, acts, rs = [], [], []
+    for _ in range(40):
+        x = torch.randn(3, 5, generator=g, dtype=torch.float64)
+        a = reuse.select(x)
+        r = torch.randn(3, generator=g, dtype=torch.float64)
+        reuse.observe(a, r, x)  # same tensor as scored: the cached path
+        fresh.observe(a, r, x.clone())  # another tensor: products recomputed
+        xs.append(x), acts.append(a), rs.append(r)
+    assert torch.allclose(reuse.stats, fresh.stats, rtol=0, atol=1e-12)
+    x, a = torch.stack(xs, 1), torch.stack(acts, 1)
+    for b in range(3):
+        for k in range(4):
+            sel = a[b] == k
+            theta = torch.linalg.solve(torch.eye(5, dtype=torch.float64) + x[b, sel].T @ x[b, sel],
+                                       x[b, sel].T @ torch.stack(rs, 1)[b, sel])
+            assert torch.allclose(reuse.theta[b, k], theta, atol=1e-10)
+    # a context changed in place after scoring is not reused (its version moved), nor one scored before an update
+    x = torch.randn(3, 5, generator=g, dtype=torch.float64)
+    a = reuse.select(x)
+    x.mul_(2.0)
+    one = torch.ones(3, dtype=torch.float64)
+    for _ in range(2):
+        reuse.observe(a, one, x)
+        fresh.observe(a, one, x.clone())
+    assert torch.allclose(reuse.stats, fresh.stats, rtol=0, atol=1e-12)
+    other = LinUCB(4, 5, (3,), dtype=torch.float64)
+    other.observe(a, one, x)
+    a = reuse.select(x)
+    for agent in (reuse, fresh):  # the state changed (loaded in place) after scoring
+        agent.load_state_dict(other.state_dict())
+    reuse.observe(a, one, x)
+    fresh.observe(a, one, x.clone())
+    assert torch.allclose(reuse.stats, fresh.stats, rtol=0, atol=1e-12)
+
+
+@pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None, reason="torch.compile needs a C++ "
+                    "compiler on CPU")
+def test_linucb_compiled_equals_eager():
+    from rlblocks.collectors.bandit_loop import run_bandit
+    from rlblocks.envs.bandits import ContextualBanditEnv
+
+    out = {}
+    for compiled in (False, True):
+        env = ContextualBanditEnv.random(5, 6, (64,), seed=0)
+        agent = LinUCB(5, 6, (64,), seed=0, compile=compiled)
+        regret = run_bandit(env, agent, 150, record_every=150, progress=False)["regret"]
+        out[compiled] = agent, regret
+    (eager, r0), (comp, r1) = out[False], out[True]
+    assert comp.compiled and not eager.compiled
+    assert torch.allclose(comp.stats, eager.stats, atol=1e-4) and torch.equal(comp.counts, eager.counts)
+    assert torch.allclose(r1, r0)  # the same arms every round (regret sums mu* - mu_a)
 
 
 def test_linucb_batched_equals_loop():
