@@ -184,6 +184,37 @@ def report(results: dict, args) -> str:
     return "\n".join(lines)
 
 
+def report_saved(args) -> str:
+    """The report of runs saved with ``--runs-file``: per task, the seeds that have a run of every saved
+    configuration (a seed missing one is left out, and named)."""
+    runs = [json.loads(line) for path in args.report_from for line in open(path) if line.strip()]
+    if args.frames:
+        runs = [r for r in runs if r["frames"] == args.frames]
+    tasks = [t for t in args.tasks if any(r["task"] == t for r in runs)]
+    if not tasks:
+        raise SystemExit(f"no saved runs of tasks {args.tasks} in {args.report_from}")
+    results, notes, all_seeds, loads = {}, [], set(), []
+    for task in tasks:
+        mine = [r for r in runs if r["task"] == task]
+        by_key = {}
+        for r in mine:
+            by_key.setdefault((task, r["label"], r["envs"]), {})[r["seed"]] = r
+        seeds = sorted(set.intersection(*(set(v) for v in by_key.values())))
+        left = sorted({r["seed"] for r in mine} - set(seeds))
+        if left:
+            notes.append(f"{TASKS[task]['env']}: seeds {left} left out (a configuration is missing).")
+        for key, per_seed in by_key.items():
+            results[key] = [per_seed[s] for s in seeds]
+        all_seeds |= set(seeds)
+        loads += [r["load"] for r in mine if r["seed"] in seeds]
+        args.envs = mine[0]["n_envs"] if mine[0]["envs"] == "ours" else args.envs
+    args.tasks, args.seeds = tasks, sorted(all_seeds)
+    text = report(results, args)
+    text += (f"\nOne torch thread per run; load average (1 min) after each run: min {min(loads):.1f}, median "
+             f"{statistics.median(loads):.1f}, max {max(loads):.1f} on {os.cpu_count()} cores.\n")
+    return text + "".join(f"\n{n}" for n in notes)
+
+
 def update_results(path: str, text: str, argv) -> None:
     """Replace this bench's block (between its markers) in ``path``; see ``_results.write_block``."""
     from _results import write_block
@@ -202,6 +233,10 @@ def main(argv=None) -> str:
     parser.add_argument("--envs", type=int, default=8, help="env copies stepped together (ours; the peer's 2nd run)")
     parser.add_argument("--skip", nargs="*", default=[], help="labels of CONFIGS to leave out (substring match)")
     parser.add_argument("--update-results", default=None, help="rewrite this file's policy-optimization block")
+    parser.add_argument("--runs-file", default=None, help="append every finished run to this JSON-lines file")
+    parser.add_argument("--report-from", nargs="+", default=None, metavar="FILE",
+                        help="run nothing: report the runs saved by --runs-file in these files (the seeds that "
+                             "have every configuration of the task)")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
@@ -209,6 +244,12 @@ def main(argv=None) -> str:
         return ""
     if args.quick:
         args.frames, args.seeds = args.frames or 4096, args.seeds[:1]
+    if args.report_from:
+        text = report_saved(args)
+        print(text)
+        if args.update_results:
+            update_results(args.update_results, text, argv)
+        return text
     load = [os.getloadavg()[0]]
     results: dict = {}
     configs = [c for c in CONFIGS if not any(s in f"{c[0]} envs={c[3]}" for s in args.skip)]
@@ -224,6 +265,10 @@ def main(argv=None) -> str:
                 results.setdefault((task, label, envs), [None] * len(args.seeds))[i] = res
                 load.append(os.getloadavg()[0])
                 print(f"# {task} seed {seed} {label} envs={n}: {json.dumps(res)}", file=sys.stderr, flush=True)
+                if args.runs_file:
+                    with open(args.runs_file, "a") as f:
+                        f.write(json.dumps({"task": task, "label": label, "envs": envs, "n_envs": n, "seed": seed,
+                                            "frames": frames, "load": load[-1], **res}) + "\n")
     text = report(results, args)
     text += (f"\nOne torch thread per run; load average (1 min) over the runs: min {min(load):.1f}, "
              f"median {statistics.median(load):.1f}, max {max(load):.1f} on {os.cpu_count()} cores.\n")
