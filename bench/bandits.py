@@ -39,7 +39,7 @@ from rlblocks.modules.linucb import LinUCB
 from rlblocks.modules.thompson import ThompsonSampling
 
 K, DIM, GAP = 10, 10, 0.1
-TARGETS = {"UCB1": 2300.0, "Thompson": 340.0}
+TARGETS = {"UCB1": 2300.0, "Thompson": 340.0, "Thompson cheng": 340.0}
 RATIO_TARGET = 1000.0
 HEADING = "## Bandits (issue 5)"
 MARKERS = {part: (f"<!-- bench/bandits.py {part}: begin -->", f"<!-- bench/bandits.py {part}: end -->")
@@ -50,8 +50,14 @@ def _ours(name: str, instances: int, seed: int):
     if name.startswith("LinUCB"):  # "LinUCB": compiled kernels; "LinUCB eager": without torch.compile
         agent = LinUCB(K, DIM, (instances,), seed=seed, compile=name == "LinUCB")
         return ContextualBanditEnv.random(K, DIM, (instances,), seed=seed), agent
-    env = BanditEnv.with_gap(K, GAP, (instances,), seed=seed)
-    return env, (UCB1 if name == "UCB1" else ThompsonSampling)(K, (instances,), seed=seed)
+    return BanditEnv.with_gap(K, GAP, (instances,), seed=seed), _agent(name, instances, seed)
+
+
+def _agent(name: str, instances: int, seed: int):
+    """"UCB1"; "Thompson" (the fused C++ sampler, ``sampler="fused"``); "Thompson cheng" (tensor ops)."""
+    if name == "UCB1":
+        return UCB1(K, (instances,), seed=seed)
+    return ThompsonSampling(K, (instances,), seed=seed, sampler="cheng" if name == "Thompson cheng" else "fused")
 
 
 def _mabwiser(name: str, seed: int):
@@ -111,7 +117,7 @@ def throughput(name: str, instances: int, steps: int, rounds: int, peer_decision
 
 def regret(name: str, horizon: int, runs: int, best_mean: float, seed: int = 0) -> tuple[float, float, float]:
     env = BanditEnv.with_gap(K, GAP, (runs,), best_mean=best_mean, seed=seed)
-    agent = (UCB1 if name == "UCB1" else ThompsonSampling)(K, (runs,), seed=seed)
+    agent = _agent(name, runs, seed)
     start = time.perf_counter()
     final = run_bandit(env, agent, horizon, record_every=horizon, progress=True)["regret"][:, -1]
     return final.mean().item(), final.std().item() / runs**0.5, time.perf_counter() - start
@@ -136,8 +142,9 @@ def main(argv=None) -> dict[str, str]:
     parser.add_argument("--best-means", type=float, nargs="+", default=[0.5], help="best arm means to test")
     parser.add_argument("--skip-regret", action="store_true")
     parser.add_argument("--skip-throughput", action="store_true")
-    parser.add_argument("--agents", nargs="+", default=["UCB1", "Thompson", "LinUCB", "LinUCB eager"],
-                        help="throughput agents ('LinUCB' runs compile=True, 'LinUCB eager' compile=False)")
+    parser.add_argument("--agents", nargs="+", default=["UCB1", "Thompson", "Thompson cheng", "LinUCB", "LinUCB eager"],
+                        help="throughput agents ('Thompson': sampler='fused', 'Thompson cheng': the tensor sampler; "
+                             "'LinUCB': compile=True, 'LinUCB eager': compile=False)")
     parser.add_argument("--regret-agents", nargs="+", default=["UCB1", "Thompson"], help="regret agents")
     parser.add_argument("--seed", type=int, default=0, help="seed of the regret runs (env and agent)")
     parser.add_argument("--update-results", default=None, metavar="FILE",
@@ -151,7 +158,7 @@ def main(argv=None) -> dict[str, str]:
     reports = {}
 
     rows = []
-    peer_decisions = {"UCB1": 300, "Thompson": 300, "LinUCB": 60, "LinUCB eager": 60}
+    peer_decisions = {"UCB1": 300, "Thompson": 300, "Thompson cheng": 300, "LinUCB": 60, "LinUCB eager": 60}
     load = os.getloadavg()[0]
     with _one_blas_thread():
         for name in () if args.skip_throughput else args.agents:

@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from .bandits import BanditAgent
+from .thompson_kernel import thompson_argmax
 
 __all__ = ["ThompsonSampling", "sample_gamma", "sample_beta"]
 
@@ -138,8 +139,10 @@ class ThompsonSampling(BanditAgent):
       ``N(S_a/(n_a+1), 1/(n_a+1))``.
 
     Samples are continuous, so ties have probability zero (``ties="first"``). Beta draws use ``sample_beta`` with
-    ``method=sampler``: ``"cheng"`` (default, about 2.2 uniforms per arm and instance) or ``"gamma"`` (about 4.1);
-    both are exact, with different random streams.
+    ``method=sampler``: ``"cheng"`` (default, about 2.2 uniforms per arm and instance) or ``"gamma"`` (about 4.1),
+    or ``sampler="fused"``: Cheng's BB and the argmax in one C++ kernel (``thompson_kernel.beta_argmax``, built on
+    first use; CPU, float32, needs ``alpha, beta >= 1``; about 5x faster per step on one thread). All three are
+    exact, with different random streams.
     """
 
     def __init__(self, num_arms: int, batch_size: Sequence[int] = (), *, prior: str = "beta", alpha: float = 1.0,
@@ -147,8 +150,11 @@ class ThompsonSampling(BanditAgent):
                  sampler: str = "cheng", **kwargs):
         if prior not in ("beta", "gaussian"):
             raise ValueError(f"prior must be 'beta' (Bernoulli rewards) or 'gaussian'; got {prior!r}")
-        if sampler not in ("cheng", "gamma"):
-            raise ValueError(f"sampler must be 'cheng' or 'gamma' (see sample_beta); got {sampler!r}")
+        if sampler not in ("cheng", "gamma", "fused"):
+            raise ValueError(f"sampler must be 'cheng', 'gamma' (see sample_beta) or 'fused'; got {sampler!r}")
+        if sampler == "fused" and prior == "beta" and not (alpha >= 1 and beta >= 1):
+            raise ValueError(f"sampler='fused' (Cheng's BB) needs alpha, beta >= 1; got alpha={alpha}, beta={beta}: "
+                             "use sampler='cheng'")
         if not (alpha > 0 and beta > 0 and prior_std > 0 and noise_std > 0):
             raise ValueError("alpha, beta, prior_std and noise_std must be > 0")
         super().__init__(num_arms, batch_size, **kwargs)
@@ -172,8 +178,20 @@ class ThompsonSampling(BanditAgent):
         mean = (self.prior_mean / self.prior_std**2 + sums / self.noise_std**2) / tau
         return mean, tau.rsqrt()
 
+    def _fused(self) -> bool:
+        return self.sampler == "fused" and self.prior == "beta" and self.device.type == "cpu"
+
+    def select(self, context: Tensor | None = None) -> Tensor:
+        if self._fused():  # the posterior, the draws and the argmax in one kernel call
+            buf = self._buffers
+            return thompson_argmax(buf["counts"], buf["sums"], self.alpha, self.beta, self.generator)[1]
+        return super().select(context)
+
     def scores(self, context: Tensor | None = None) -> Tensor:
         p, q = self.posterior()
         if self.prior == "beta":
-            return sample_beta(p, q, self.generator, method=self.sampler)
+            if self._fused():
+                buf = self._buffers
+                return thompson_argmax(buf["counts"], buf["sums"], self.alpha, self.beta, self.generator)[0].to(p.dtype)
+            return sample_beta(p, q, self.generator, method="cheng" if self.sampler == "fused" else self.sampler)
         return p + q * torch.randn(p.shape, generator=self.generator, device=p.device, dtype=p.dtype)
