@@ -115,12 +115,23 @@ def throughput(name: str, instances: int, steps: int, rounds: int, peer_decision
             "lo": min(ratios), "hi": max(ratios)}
 
 
-def regret(name: str, horizon: int, runs: int, best_mean: float, seed: int = 0) -> tuple[float, float, float]:
+def regret(name: str, horizon: int, runs: int, best_mean: float, seed: int = 0) -> tuple[torch.Tensor, float]:
+    """The final regret of each of ``runs`` runs (one batch; env and agent seeded with ``seed``), and the wall s."""
     env = BanditEnv.with_gap(K, GAP, (runs,), best_mean=best_mean, seed=seed)
     agent = _agent(name, runs, seed)
     start = time.perf_counter()
     final = run_bandit(env, agent, horizon, record_every=horizon, progress=True)["regret"][:, -1]
-    return final.mean().item(), final.std().item() / runs**0.5, time.perf_counter() - start
+    return final, time.perf_counter() - start
+
+
+def _regret_row(name: str, best: float, seed: str, final: torch.Tensor, horizon: int, secs: float | None) -> str:
+    mean, se = final.mean().item(), final.std().item() / final.numel() ** 0.5
+    q = torch.quantile(final.double(), torch.tensor([0.5, 0.95], dtype=torch.float64)).tolist()
+    target = f"<= {TARGETS[name]:,.0f}: {'met' if mean <= TARGETS[name] else 'MISSED'}" \
+        if horizon == 1_000_000 else "n/a (T != 1e6)"
+    wall = "" if secs is None else f"{secs:,.0f}"
+    return (f"| {name} | {best} vs {best - GAP:.1f} | {seed} | {mean:,.1f} +- {se:.1f} | {q[0]:,.1f} | {q[1]:,.1f} | "
+            f"{final.max().item():,.1f} | {target} | {wall} |")
 
 
 def _one_blas_thread():
@@ -146,7 +157,8 @@ def main(argv=None) -> dict[str, str]:
                         help="throughput agents ('Thompson': sampler='fused', 'Thompson cheng': the tensor sampler; "
                              "'LinUCB': compile=True, 'LinUCB eager': compile=False)")
     parser.add_argument("--regret-agents", nargs="+", default=["UCB1", "Thompson"], help="regret agents")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the regret runs (env and agent)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0],
+                        help="seeds of the regret batches (env and agent); each seed is a batch of --runs runs")
     parser.add_argument("--update-results", default=None, metavar="FILE",
                         help="rewrite this bench's blocks (between its markers) in FILE, e.g. bench/RESULTS.md")
     args = parser.parse_args(argv)
@@ -184,18 +196,24 @@ def main(argv=None) -> dict[str, str]:
         rows = []
         for best in args.best_means:
             for name in args.regret_agents:
-                mean, se, secs = regret(name, horizon, runs, best, args.seed)
-                target = f"<= {TARGETS[name]:,.0f}: {'met' if mean <= TARGETS[name] else 'MISSED'}" \
-                    if horizon == 1_000_000 else "n/a (T != 1e6)"
-                rows.append(f"| {name} | {best} vs {best - GAP:.1f} | {mean:,.1f} +- {se:.1f} | {target} | "
-                            f"{secs:,.0f} |")
-                print(rows[-1], flush=True)
+                finals = []
+                for seed in args.seeds:
+                    final, secs = regret(name, horizon, runs, best, seed)
+                    finals.append(final)
+                    rows.append(_regret_row(name, best, f"{seed}", final, horizon, secs))
+                    print(rows[-1], flush=True)
+                if len(finals) > 1:
+                    rows.append(_regret_row(name, best, f"all {len(finals)} ({len(finals) * runs} runs)",
+                                            torch.cat(finals), horizon, None))
+                    print(rows[-1], flush=True)
         reports["regret"] = "\n".join([
-            f"Expected regret at T = {horizon:,}, K = {K} Bernoulli arms, gap {GAP}, {runs} runs (mean +- s.e.), "
-            f"seed {args.seed}",
+            f"Expected regret at T = {horizon:,}, K = {K} Bernoulli arms, gap {GAP}; each seed is a batch of {runs} "
+            "runs (mean +- s.e., median, 95th percentile and max of the runs). Thompson: `sampler='fused'`; "
+            "Thompson cheng: the tensor sampler (same law, another random stream).",
             "",
-            "| agent | means (best vs others) | regret | target | wall s |",
-            "|---|---|---|---|---|",
+            "| agent | means (best vs others) | seed | regret | median | p95 | max | target (mean of a batch) | "
+            "wall s |",
+            "|---|---|---|---|---|---|---|---|---|",
             *rows,
         ])
     for report in reports.values():
