@@ -5,8 +5,9 @@ Where the time of a TorchRL on-policy loop goes on one CPU thread (profiled on P
 and spec bookkeeping per key and per transform), and the collector and the policy module add as much again. All
 of it is paid per *call*, not per environment, so stepping many copies in one call divides it by their number:
 
-* :class:`VectorGymEnv` is a TorchRL ``EnvBase`` over a Gymnasium ``SyncVectorEnv`` (all copies in this process:
-  no worker processes to feed on a small machine), with auto-reset disabled so that TorchRL's own partial resets
+* :class:`VectorGymEnv` is a TorchRL ``EnvBase`` over ``num_envs`` Gymnasium envs stepped in a loop in this process
+  (no worker processes to feed on a small machine; the loop writes into preallocated arrays, without the info
+  merging and copies of Gymnasium's ``SyncVectorEnv``), with no auto-reset, so that TorchRL's own partial resets
   (``"_reset"``) apply and the true final observation of every episode is kept. It does in NumPy, inside its step,
   what would otherwise be three transforms: the float32 cast (``DoubleToFloat``), the action clip to the bounds
   (an inverse ``ClipTransform``: the stored action stays the policy's sample) and the running episode return
@@ -62,11 +63,8 @@ class VectorGymEnv(EnvBase):
         n = int(num_envs)
         super().__init__(batch_size=torch.Size([n]), device=device)
         self.env_id = env_id
-        self._env = gym.vector.SyncVectorEnv(
-            [lambda: gym.make(env_id, disable_env_checker=True, **make_kwargs)] * n,
-            autoreset_mode=gym.vector.AutoresetMode.DISABLED,
-        )
-        obs_space, act_space = self._env.single_observation_space, self._env.single_action_space
+        self._envs = [gym.make(env_id, disable_env_checker=True, **make_kwargs) for _ in range(n)]
+        obs_space, act_space = self._envs[0].observation_space, self._envs[0].action_space
         if not isinstance(obs_space, gym.spaces.Box):
             raise TypeError(f"VectorGymEnv needs a Box observation space; {env_id} has {obs_space}: use GymEnv")
         self.observation_spec = Composite(
@@ -90,50 +88,48 @@ class VectorGymEnv(EnvBase):
             done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=(n,), device=device
         )
         self._return = np.zeros(n, dtype=np.float32)
+        self._obs = np.zeros((n, *obs_space.shape), dtype=np.float32)  # the latest observation of every copy
+        self._reward = np.zeros(n, dtype=np.float32)
+        self._terminated, self._truncated = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
 
-    def _out(self, obs, **entries) -> TensorDict:
+    def _out(self, **entries) -> TensorDict:
         n = self.batch_size[0]
         data = {
-            "observation": torch.from_numpy(np.asarray(obs, dtype=np.float32)),
+            "observation": torch.from_numpy(self._obs.copy()),
             "episode_reward": torch.from_numpy(self._return.copy()).unsqueeze(-1),
         }
-        for key, value in entries.items():
-            data[key] = torch.from_numpy(np.asarray(value).reshape(n, 1))
+        for key, value in entries.items():  # fresh arrays: the tensors may outlive the next step
+            data[key] = torch.from_numpy(np.array(value).reshape(n, 1))
         td = TensorDict(data, self.batch_size)
         return td if self.device.type == "cpu" else td.to(self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None if tensordict is None else tensordict.get("_reset", None)
-        if mask is None or bool(mask.all()):
-            obs, _ = self._env.reset()
-            self._return[:] = 0.0
-        else:
-            mask = mask.reshape(-1).cpu().numpy()
-            obs, _ = self._env.reset(options={"reset_mask": mask})
-            self._return[mask] = 0.0
+        which = range(len(self._envs)) if mask is None else np.flatnonzero(mask.reshape(-1).cpu().numpy())
+        for i in which:
+            self._obs[i] = self._envs[i].reset()[0]
+            self._return[i] = 0.0
         no = np.zeros(self.batch_size[0], dtype=bool)
-        return self._out(obs, done=no, terminated=no, truncated=no)
+        return self._out(done=no, terminated=no, truncated=no)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").detach().cpu().numpy()
         if self._low is not None:
             action = np.clip(action, self._low, self._high)
-        obs, reward, terminated, truncated, _ = self._env.step(action)
-        self._return += reward.astype(np.float32)
-        return self._out(
-            obs,
-            reward=reward.astype(np.float32),
-            done=terminated | truncated,
-            terminated=terminated,
-            truncated=truncated,
-        )
+        obs, reward, terminated, truncated = self._obs, self._reward, self._terminated, self._truncated
+        for i, env in enumerate(self._envs):
+            obs[i], reward[i], terminated[i], truncated[i], _ = env.step(action[i])
+        self._return += reward
+        return self._out(reward=reward, done=terminated | truncated, terminated=terminated, truncated=truncated)
 
     def _set_seed(self, seed: int | None) -> None:
-        self._env.reset(seed=seed)
+        for i, env in enumerate(self._envs):  # copy i gets seed + i (Gymnasium's vector convention)
+            self._obs[i] = env.reset(seed=None if seed is None else seed + i)[0]
         self._return[:] = 0.0
 
     def close(self, *, raise_if_closed: bool = True) -> None:
-        self._env.close()
+        for env in self._envs:
+            env.close()
         super().close(raise_if_closed=raise_if_closed)
 
 

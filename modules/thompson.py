@@ -141,8 +141,9 @@ class ThompsonSampling(BanditAgent):
     Samples are continuous, so ties have probability zero (``ties="first"``). Beta draws use ``sample_beta`` with
     ``method=sampler``: ``"cheng"`` (default, about 2.2 uniforms per arm and instance) or ``"gamma"`` (about 4.1),
     or ``sampler="fused"``: Cheng's BB and the argmax in one C++ kernel (``thompson_kernel.beta_argmax``, built on
-    first use; CPU, float32, needs ``alpha, beta >= 1``; about 5x faster per step on one thread). All three are
-    exact, with different random streams.
+    first use; CPU, float32, needs ``alpha, beta >= 1``; on other devices, and for ``prior="gaussian"``, the tensor
+    samplers run instead; about 5x faster per step on one thread). All three are exact, with different random
+    streams.
     """
 
     def __init__(self, num_arms: int, batch_size: Sequence[int] = (), *, prior: str = "beta", alpha: float = 1.0,

@@ -52,18 +52,17 @@ def test_continuous_actions_are_clipped_on_the_way_in_and_stored_as_sampled():
     for clip in (True, False):
         env = VectorGymEnv("Pendulum-v1", 2, clip_actions=clip)
         check_env_specs(env)
-        inner_step = env._env.step
+        for i, copy in enumerate(env._envs):  # what each Gymnasium copy is stepped with
+            def spy(action, inner_step=copy.step, clip=clip, i=i):
+                seen.setdefault(clip, {})[i] = np.array(action).tolist()
+                return inner_step(action)
 
-        def spy(action, inner_step=inner_step, clip=clip):
-            seen[clip] = np.array(action)
-            return inner_step(action)
-
-        env._env.step = spy
+            copy.step = spy
         td = env.reset()
         td["action"] = torch.tensor([[5.0], [-7.0]])
         out = env.step(td)
         assert out["action"].tolist() == [[5.0], [-7.0]]  # the data keeps the policy's sample
-    assert seen[True].tolist() == [[2.0], [-2.0]] and seen[False].tolist() == [[5.0], [-7.0]]
+    assert seen[True] == {0: [2.0], 1: [-2.0]} and seen[False] == {0: [5.0], 1: [-7.0]}
 
 
 def test_collector_batches_keep_the_final_observation_and_restart_per_copy():
@@ -137,3 +136,15 @@ def test_loss_data_keys_are_the_root_keys_the_loss_reads(cls):
     assert not any(isinstance(k, tuple) and k[0] == "next" for k in keys)
     loss.set_keys(advantage="adv")
     assert "adv" in loss_data_keys(loss) and "advantage" not in loss_data_keys(loss)
+
+
+def test_set_seed_seeds_copy_i_with_seed_plus_i():
+    env = VectorGymEnv("Pendulum-v1", 3)
+    env.set_seed(11)
+    td = env.reset()
+    for i in range(3):  # set_seed resets each copy with its seed; the reset after it draws the next start
+        ref = gym.make("Pendulum-v1")
+        ref.reset(seed=11 + i)
+        np.testing.assert_allclose(td["observation"][i].numpy(), ref.reset()[0], rtol=1e-6)
+    env.set_seed(11)  # replays
+    assert torch.equal(env.reset()["observation"], td["observation"])
