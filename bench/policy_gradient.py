@@ -42,7 +42,9 @@ import sys
 import time
 
 HEADING = "## Policy optimization (issue 3)"
-BEGIN, END = "<!-- bench/policy_gradient.py output: begin -->", "<!-- bench/policy_gradient.py output: end -->"
+def markers(block: str = "output") -> tuple[str, str]:
+    """The RESULTS.md markers of a block of this bench ("output": the main table)."""
+    return f"<!-- bench/policy_gradient.py {block}: begin -->", f"<!-- bench/policy_gradient.py {block}: end -->"
 TASKS = {
     "pendulum": {"env": "Pendulum-v1", "frames": 100_000, "batch": 1024, "gamma": 0.9,
                  "lr": {"ppo": 1e-3, "trpo": 1e-3}},
@@ -215,12 +217,13 @@ def report_saved(args) -> str:
     return text + "".join(f"\n{n}" for n in notes)
 
 
-def update_results(path: str, text: str, argv) -> None:
-    """Replace this bench's block (between its markers) in ``path``; see ``_results.write_block``."""
+def update_results(path: str, text: str, argv, block: str = "output") -> None:
+    """Replace this bench's block ``block`` (between its markers) in ``path``; see ``_results.write_block``."""
     from _results import write_block
 
+    begin, end = markers(block)
     cmd = "python bench/policy_gradient.py " + " ".join(argv)
-    write_block(path, begin=BEGIN, end=END, heading=HEADING, command=cmd, report=text)
+    write_block(path, begin=begin, end=end, heading=HEADING, command=cmd, report=text)
 
 
 def main(argv=None) -> str:
@@ -233,6 +236,7 @@ def main(argv=None) -> str:
     parser.add_argument("--envs", type=int, default=8, help="env copies stepped together (ours; the peer's 2nd run)")
     parser.add_argument("--skip", nargs="*", default=[], help="labels of CONFIGS to leave out (substring match)")
     parser.add_argument("--update-results", default=None, help="rewrite this file's policy-optimization block")
+    parser.add_argument("--block", default="output", help="the name of the RESULTS.md block to rewrite")
     parser.add_argument("--runs-file", default=None, help="append every finished run to this JSON-lines file")
     parser.add_argument("--report-from", nargs="+", default=None, metavar="FILE",
                         help="run nothing: report the runs saved by --runs-file in these files (the seeds that "
@@ -248,7 +252,7 @@ def main(argv=None) -> str:
         text = report_saved(args)
         print(text)
         if args.update_results:
-            update_results(args.update_results, text, argv)
+            update_results(args.update_results, text, argv, args.block)
         return text
     load = [os.getloadavg()[0]]
     results: dict = {}
@@ -274,7 +278,7 @@ def main(argv=None) -> str:
              f"median {statistics.median(load):.1f}, max {max(load):.1f} on {os.cpu_count()} cores.\n")
     print(text)
     if args.update_results:
-        update_results(args.update_results, text, argv)
+        update_results(args.update_results, text, argv, args.block)
     return text
 
 
