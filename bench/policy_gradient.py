@@ -60,6 +60,7 @@ CONFIGS = [
     ("stable-baselines3 PPO", "sb3", "ppo", "ours", []),
     ("rlblocks TRPOLoss", "ours", "trpo", "ours", []),
     ("rlblocks TRPOLoss, --compile true", "ours", "trpo", "ours", ["--compile", "true"]),
+    ("rlblocks TRPOLoss, --damped-step-size true", "ours", "trpo", "ours", ["--damped-step-size", "true"]),
     ("sb3-contrib TRPO", "sb3", "trpo", 1, []),
     ("sb3-contrib TRPO", "sb3", "trpo", "ours", []),
 ]

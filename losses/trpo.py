@@ -39,6 +39,9 @@ class TRPOLoss(PolicyGradientLossBase):
     Keyword Args (besides those below):
         delta: the trust-region radius (paper: 0.01).
         backtrack_ratio: the shrink factor of the line search (0.8); max_backtracks: shrinks tried (10).
+        damped_step_size: size the full step with the damped curvature, ``sqrt(2 delta / s^T (F + damping I) s)``,
+            as Schulman's reference code and sb3-contrib do (a shorter step wherever the damping is not negligible
+            against ``F``); default False: the paper's ``s^T F s``.
     """
 
     __doc__ += _DOC_COMMON
@@ -58,6 +61,7 @@ class TRPOLoss(PolicyGradientLossBase):
         loss_critic_type: str = "l2",
         normalize_advantage: bool = False,
         kl_samples: int = 16,
+        damped_step_size: bool = False,
         functional: bool = True,
         reduction: str = "mean",
     ) -> None:
@@ -79,6 +83,7 @@ class TRPOLoss(PolicyGradientLossBase):
         self.cg_iters, self.cg_residual_tol = int(cg_iters), float(cg_residual_tol)
         self.backtrack_ratio, self.max_backtracks = float(backtrack_ratio), int(max_backtracks)
         self.kl_samples = int(kl_samples)
+        self.damped_step_size = bool(damped_step_size)
 
     @property
     def out_keys(self):
@@ -99,6 +104,8 @@ class TRPOLoss(PolicyGradientLossBase):
         surrogate0, g, s, shs, cg = prob.direction()
         nan = torch.full((), float("nan"), dtype=g.dtype, device=g.device)
         kl, improvement, expected, backtracks, fraction, accepted = nan, nan, nan, 0, 0.0, False
+        if self.damped_step_size:
+            shs = shs + self.damping * s.dot(s)
         if bool(torch.isfinite(s).all()) and bool(torch.isfinite(shs)) and bool(shs > 0):
             full_step = math.sqrt(2.0 * self.delta) / shs.sqrt() * s
             expected = g.dot(full_step)

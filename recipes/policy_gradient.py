@@ -60,6 +60,8 @@ class Config:
     critic_loss: str = field(default="l2", metadata={"help": "critic loss: l2, smooth_l1 or l1"})
     normalize_advantage: bool = field(default=True, metadata={"help": "standardise advantages per minibatch"})
     cg_iters: int = field(default=10, metadata={"help": "conjugate-gradient iterations (TRPO/NPG)"})
+    damped_step_size: bool = field(default=False, metadata={
+        "help": "TRPO: size the step with s^T (F + damping I) s, as sb3-contrib and Schulman's code do"})
     hidden: int = field(default=64, metadata={"help": "width of the two hidden layers (actor and critic)"})
     ortho_init: bool = field(default=True, metadata={"help": "orthogonal init, gain sqrt(2); heads 0.01 / 1 (SB3)"})
     policy: str = field(default="normal", metadata={"help": f"continuous-action policy, one of {POLICIES}"})
@@ -145,7 +147,8 @@ def make_loss(cfg: Config, actor, critic):
     elif cfg.loss == "torchrl-ppo":
         loss = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff, **common)
     elif cfg.loss == "trpo":
-        loss = TRPOLoss(actor, critic, delta=cfg.delta, cg_iters=cfg.cg_iters, **common)
+        loss = TRPOLoss(actor, critic, delta=cfg.delta, cg_iters=cfg.cg_iters, damped_step_size=cfg.damped_step_size,
+                        **common)
     elif cfg.loss == "npg":
         loss = NPGLoss(actor, critic, step_size=cfg.delta, cg_iters=cfg.cg_iters, **common)
     else:

@@ -13,6 +13,7 @@ from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, TruncatedNormal
 
 from rlblocks.losses import NPGLoss, TRPOLoss
+from rlblocks.losses._trust_region import _NaturalGradientProblem
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
@@ -91,6 +92,23 @@ def _scale_problem():
     # exponentially (KL(N(0,1) || N(0,e^-x)) = -x + e^{2x}/2 - 1/2) while its quadratic model is only x^2
     td["advantage"] = 1 - td["action"].pow(2)
     return module, actor, td
+
+
+def test_trpo_damped_step_size_scales_the_full_step_by_the_damped_curvature(builders):
+    """expected_improvement = g^T full_step is linear in the step length, so the two sizings' ratio is
+    sqrt(s^T F s / s^T (F + damping I) s) exactly, with s and s^T F s recomputed here from the same direction."""
+    actor = builders["actor"]("normal")
+    td = builders["batch"](actor, n=256)
+    infos, dirs = {}, {}
+    for damped in (False, True):
+        clone = copy.deepcopy(actor)
+        loss = TRPOLoss(clone, damping=0.5, damped_step_size=damped)
+        dirs[damped] = _NaturalGradientProblem(loss, td.clone(False), loss.kl_samples).direction()
+        infos[damped] = loss.step(td)
+    _, _, s, shs, _ = dirs[False]
+    ratio = infos[True]["expected_improvement"] / infos[False]["expected_improvement"]
+    torch.testing.assert_close(ratio, (shs / (shs + 0.5 * s.dot(s))).sqrt(), rtol=1e-4, atol=0)
+    assert ratio < 0.99  # the damping mattered on this problem
 
 
 def test_trpo_restores_the_actor_bit_for_bit_when_no_candidate_meets_the_constraint():
