@@ -180,7 +180,7 @@ class ThompsonSampling(BanditAgent):
         return mean, tau.rsqrt()
 
     def _fused(self) -> bool:
-        return self.sampler == "fused" and self.prior == "beta" and self.device.type == "cpu"
+        return self.sampler == "fused" and self.prior == "beta" and self._buffers["counts"].device.type == "cpu"
 
     def select(self, context: Tensor | None = None) -> Tensor:
         if self._fused():  # the posterior, the draws and the argmax in one kernel call

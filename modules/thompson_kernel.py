@@ -54,7 +54,8 @@ static inline bool bb_propose(float a, float b, uint64_t z, float* out) {
   float u2 = ((float)((z >> 8) & 0xFFFFFFu) + 0.5f) * SCALE;
   float v = beta * std::log(u1 / (1.0f - u1));
   float e = lo * std::expm1(v);  // W - lo
-  float test = alpha * std::log1p(e / alpha) - gamma * v + 2.0f * std::log(u1) + std::log(u2);
+  // log(U1^2 U2) in one logarithm: U1^2 U2 >= 2^-75 stays a normal float32.
+  float test = alpha * std::log1p(e / alpha) - gamma * v + std::log(u1 * u1 * u2);
   *out = (a > b ? hi : e + lo) / (e + alpha);
   return test < NEG_LOG4;
 }
@@ -171,8 +172,7 @@ def beta_argmax(a: Tensor, b: Tensor, generator: torch.Generator | None = None, 
     if a.device.type != "cpu" or b.device.type != "cpu":
         raise ValueError("the fused Thompson kernel runs on CPU; on other devices use sample_beta (sampler='cheng')")
     lead, k = a.shape[:-1], a.shape[-1]
-    a2 = a.detach().to(torch.float32).reshape(-1, k).contiguous()
-    b2 = b.detach().to(torch.float32).reshape(-1, k).contiguous()
+    a2, b2 = _rows(a, k), _rows(b, k)
     if check and a2.numel() and not float(torch.minimum(a2, b2).amin()) >= 1:
         raise ValueError("the fused kernel samples Beta(a, b) with a, b >= 1 (Cheng's BB); got a smaller or NaN "
                          "parameter: use sample_beta, which also covers min(a, b) < 1")
@@ -188,12 +188,20 @@ def thompson_argmax(counts: Tensor, sums: Tensor, alpha: float, beta: float,
         raise ValueError(f"counts and sums must be CPU tensors of one shape [*B, K]; got {tuple(counts.shape)} and "
                          f"{tuple(sums.shape)} on {counts.device}")
     lead, k = counts.shape[:-1], counts.shape[-1]
-    n = counts.detach().to(torch.float32).reshape(-1, k).contiguous()
-    s = sums.detach().to(torch.float32).reshape(-1, k).contiguous()
-    return _call(s, n, float(alpha), float(beta), True, generator, lead)
+    return _call(_rows(sums, k), _rows(counts, k), float(alpha), float(beta), True, generator, lead)
+
+
+def _rows(x: Tensor, k: int) -> Tensor:
+    """``x`` as a contiguous float32 ``[N, K]`` (a view when it already is one: the hot path)."""
+    if x.dtype is torch.float32 and x.is_contiguous() and not x.requires_grad:
+        return x.view(-1, k)
+    return x.detach().to(torch.float32).reshape(-1, k).contiguous()
+
+
+_SEED_RANGE = (-(2**63), 2**63 - 1)
 
 
 def _call(a: Tensor, b: Tensor, prior_a: float, prior_b: float, counts: bool, generator, lead):
-    seeds = torch.randint(-(2**63), 2**63 - 1, (2,), dtype=torch.int64, generator=generator).tolist()
-    x, action = _load().beta_argmax(a, b, prior_a, prior_b, counts, seeds[0], seeds[1])
+    s1, s2 = torch.randint(*_SEED_RANGE, (2,), dtype=torch.int64, generator=generator).tolist()
+    x, action = (_module or _load()).beta_argmax(a, b, prior_a, prior_b, counts, s1, s2)
     return x.view(*lead, a.shape[-1]), action.view(lead)
