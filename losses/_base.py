@@ -20,6 +20,7 @@ from torchrl.objectives import LossModule
 from torchrl.objectives.utils import ValueEstimators, default_value_kwargs, distance_loss
 from torchrl.objectives.value import GAE, TD0Estimator, TD1Estimator, TDLambdaEstimator, ValueEstimatorBase
 
+from ._shapes import as_column, entropy_column, sum_to_batch
 from .functional import explained_variance
 
 __all__ = ["PolicyGradientLossBase"]
@@ -31,17 +32,6 @@ _ESTIMATORS = {
     ValueEstimators.GAE: GAE,
 }
 _CRITIC_LOSSES = ("l1", "l2", "smooth_l1")
-
-
-def _sum_to(x: Tensor, batch_shape: torch.Size, what: str) -> Tensor:
-    """Sum trailing (per-dimension) entries so that ``x`` has ``batch_shape`` (a plain ``Normal``'s log-prob)."""
-    while x.dim() > len(batch_shape):
-        x = x.sum(-1)
-    if x.shape != batch_shape:
-        raise ValueError(
-            f"{what} has shape {tuple(x.shape)}, which does not match the data's batch shape {tuple(batch_shape)}"
-        )
-    return x
 
 
 class PolicyGradientLossBase(LossModule):
@@ -219,16 +209,7 @@ class PolicyGradientLossBase(LossModule):
             adv = td.get(self.tensor_keys.advantage)
         return self._as_column(adv, td, "advantage")
 
-    @staticmethod
-    def _as_column(x: Tensor, td: TensorDictBase, what: str) -> Tensor:
-        if x.shape == td.batch_size:
-            x = x.unsqueeze(-1)
-        if x.shape != (*td.batch_size, 1):
-            raise ValueError(
-                f"{what} must be shaped [*B, 1] or [*B] with B the data's batch shape {tuple(td.batch_size)}; "
-                f"got {tuple(x.shape)}"
-            )
-        return x
+    _as_column = staticmethod(as_column)
 
     # ------------------------------------------------------------------ actor
     def _actor_params_context(self):
@@ -257,7 +238,7 @@ class PolicyGradientLossBase(LossModule):
             )
         if action.requires_grad:
             raise RuntimeError(f"the stored action {self.tensor_keys.action!r} requires grad; detach it")
-        return _sum_to(dist.log_prob(action), td.batch_size, "log pi(a|s)").unsqueeze(-1)
+        return sum_to_batch(dist.log_prob(action), td.batch_size, "log pi(a|s)").unsqueeze(-1)
 
     def _old_log_prob(self, td: TensorDictBase) -> Tensor:
         """The behaviour policy's stored ``log pi_old(a|s)``, shaped ``[*B, 1]``."""
@@ -270,18 +251,9 @@ class PolicyGradientLossBase(LossModule):
             )
         if lp.requires_grad:
             raise RuntimeError(f"the stored log-prob {key!r} requires grad; collect data under torch.no_grad()")
-        return _sum_to(lp, td.batch_size, f"{key!r}").unsqueeze(-1)
+        return sum_to_batch(lp, td.batch_size, f"{key!r}").unsqueeze(-1)
 
-    @staticmethod
-    def _entropy(dist: D.Distribution, td: TensorDictBase, num_samples: int = 1) -> Tensor:
-        """``H[pi(.|s)]`` as ``[*B, 1]``: closed form when the distribution has one (Categorical, Normal), else
-        the Monte Carlo estimate ``-log pi(a~|s)`` (TanhNormal), reparameterised when possible."""
-        try:
-            ent = dist.entropy()
-        except NotImplementedError:
-            x = dist.rsample((num_samples,)) if dist.has_rsample else dist.sample((num_samples,))
-            ent = -dist.log_prob(x).mean(0)
-        return _sum_to(ent, td.batch_size, "entropy").unsqueeze(-1)
+    _entropy = staticmethod(entropy_column)
 
     # ------------------------------------------------------------------ critic
     def _critic_value(self, td: TensorDictBase) -> Tensor:

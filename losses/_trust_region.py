@@ -8,7 +8,8 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from ._base import PolicyGradientLossBase, _sum_to
+from ._base import PolicyGradientLossBase
+from ._shapes import sum_to_batch
 from .functional import kl_divergence, likelihood_ratio, standardize
 from .natural_gradient import ParameterSnapshot, natural_gradient_direction
 
@@ -48,7 +49,7 @@ class _NaturalGradientProblem:
                     self._samples = self.old_dist.sample((self.kl_samples,))
         if self._samples is not None:
             kl = kl_divergence(self.old_dist, new, method="sample", samples=self._samples)
-        kl = _sum_to(kl, self.td.batch_size, "KL").unsqueeze(-1)
+        kl = sum_to_batch(kl, self.td.batch_size, "KL").unsqueeze(-1)
         return self.loss._reduce_loss(kl, self.td, reduction="mean")
 
     def direction(self):
