@@ -17,6 +17,7 @@ def sherman_morrison(a_inv: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
     """``(A + x x^T)^{-1} = A^{-1} - (A^{-1} x)(A^{-1} x)^T / (1 + x^T A^{-1} x)`` for symmetric ``A``, in O(d^2).
 
     ``a_inv [*N, d, d]`` (symmetric), ``x [*N, d]``; returns the new inverse ``[*N, d, d]`` and ``A^{-1} x [*N, d]``.
+    The standalone textbook form; ``LinUCB`` applies the same step to its packed state with ``linucb_rank_one``.
     """
     if a_inv.shape[-2:] != (x.shape[-1], x.shape[-1]) or a_inv.shape[:-2] != x.shape[:-1]:
         raise ValueError(f"need a_inv [*N, d, d] and x [*N, d]; got {tuple(a_inv.shape)} and {tuple(x.shape)}")
@@ -76,7 +77,7 @@ class LinUCB(BanditAgent):
 
     ``compile=True`` runs the scores (with the argmax, for ``ties="first"``) and the update as two
     ``torch.compile``d kernels: the first call compiles, for seconds, and a C++ compiler is needed on CPU, as for any
-    ``torch.compile``; about 1.6x faster per step than eager on one CPU thread here (bench/bandits.py), with the
+    ``torch.compile``; about 1.8x faster per step than eager on one CPU thread here (bench/bandits.py), with the
     eager path's results up to float rounding.
 
     Reads the context from ``"observation"``; ties go to the lowest index (``ties="first"``), so with no data arm 0
@@ -135,22 +136,22 @@ class LinUCB(BanditAgent):
         buf, n, k, d = self._buffers, self.counts[..., 0].numel(), self.num_arms, self.dim
         return buf["stats"].view(n, d, k, d + 1), buf["b"].view(n, k, d)
 
-    def scores(self, context: Tensor | None = None) -> Tensor:
-        """``p_a = x^T theta_a + alpha sqrt(x^T A_a^{-1} x)``, ``[*B, K]``."""
+    def _score(self, fn, context: Tensor | None) -> Tensor:
+        """``fn(stats, x, alpha) -> (out, y)`` on the flat state; remembers ``y`` for the next ``observe``."""
         x = self._check_context(context, tuple(self.batch_size))
         stats, _ = self._flat()
-        p, y = self._scores_fn(stats, x.reshape(stats.shape[0], self.dim), self.alpha)
+        out, y = fn(stats, x.reshape(stats.shape[0], self.dim), self.alpha)
         self._scored = (context, context._version, stats._version, y)
-        return p.view(*self.batch_size, self.num_arms)
+        return out
+
+    def scores(self, context: Tensor | None = None) -> Tensor:
+        """``p_a = x^T theta_a + alpha sqrt(x^T A_a^{-1} x)``, ``[*B, K]``."""
+        return self._score(self._scores_fn, context).view(*self.batch_size, self.num_arms)
 
     def select(self, context: Tensor | None = None) -> Tensor:
         if self._select_fn is None or self.ties != "first":
             return super().select(context)
-        x = self._check_context(context, tuple(self.batch_size))  # compiled: the argmax in the scores' kernel
-        stats, _ = self._flat()
-        a, y = self._select_fn(stats, x.reshape(stats.shape[0], self.dim), self.alpha)
-        self._scored = (context, context._version, stats._version, y)
-        return a.view(self.batch_size)
+        return self._score(self._select_fn, context).view(self.batch_size)  # compiled: the argmax in the kernel
 
     def observe(self, action: Tensor, reward: Tensor, context: Tensor | None = None) -> None:
         """Rank-one updates of the chosen arms; ``[*B]`` actions with ``[*B, d]`` contexts, or ``[*B, T]`` with

@@ -179,20 +179,25 @@ class ThompsonSampling(BanditAgent):
         mean = (self.prior_mean / self.prior_std**2 + sums / self.noise_std**2) / tau
         return mean, tau.rsqrt()
 
-    def _fused(self) -> bool:
-        return self.sampler == "fused" and self.prior == "beta" and self._buffers["counts"].device.type == "cpu"
+    def _fused_draw(self) -> tuple[Tensor, Tensor] | None:
+        """``(theta [*B, K], argmax [*B])`` from the fused kernel (posterior formed inside it), or None where the
+        kernel does not apply (another sampler or prior, a non-CPU device)."""
+        if self.sampler != "fused" or self.prior != "beta":
+            return None
+        counts, sums = self._buffers["counts"], self._buffers["sums"]
+        if counts.device.type != "cpu":
+            return None
+        return thompson_argmax(counts, sums, self.alpha, self.beta, self.generator)
 
     def select(self, context: Tensor | None = None) -> Tensor:
-        if self._fused():  # the posterior, the draws and the argmax in one kernel call
-            buf = self._buffers
-            return thompson_argmax(buf["counts"], buf["sums"], self.alpha, self.beta, self.generator)[1]
-        return super().select(context)
+        drawn = self._fused_draw()
+        return super().select(context) if drawn is None else drawn[1]
 
     def scores(self, context: Tensor | None = None) -> Tensor:
+        drawn = self._fused_draw()
+        if drawn is not None:
+            return drawn[0].to(self._buffers["counts"].dtype)
         p, q = self.posterior()
         if self.prior == "beta":
-            if self._fused():
-                buf = self._buffers
-                return thompson_argmax(buf["counts"], buf["sums"], self.alpha, self.beta, self.generator)[0].to(p.dtype)
             return sample_beta(p, q, self.generator, method="cheng" if self.sampler == "fused" else self.sampler)
         return p + q * torch.randn(p.shape, generator=self.generator, device=p.device, dtype=p.dtype)
