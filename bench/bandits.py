@@ -224,24 +224,13 @@ def main(argv=None) -> dict[str, str]:
 
 
 def update_results(path: str, reports: dict[str, str], argv) -> None:
-    """Replace the blocks of ``reports`` (between their markers) in ``path``; a missing block is added at the end of
-    the HEADING section (the section is appended if missing). Text outside the markers is left alone."""
-    text = open(path).read() if os.path.exists(path) else "# Benchmark results\n"
+    """Replace the blocks of ``reports`` (between their markers) in ``path``; see ``_results.write_block``."""
+    from _results import write_block
+
     cmd = " ".join(["python bench/bandits.py", *argv])
-    for part, report in reports.items():
+    for part in reversed(list(reports)):  # a missing block goes right under the heading: keep the report's order
         begin, end = MARKERS[part]
-        block = f"{begin}\nCommand: `{cmd}`\n\n{report}\n{end}"
-        if begin in text and end in text:
-            text = text[: text.index(begin)] + block + text[text.index(end) + len(end):]
-        elif HEADING in text:  # at the end of the section: before the next "## " heading
-            at = text.index(HEADING) + len(HEADING)
-            nxt = text.find("\n## ", at)
-            nxt = len(text) if nxt < 0 else nxt
-            text = text[:nxt].rstrip("\n") + f"\n\n{block}\n" + text[nxt:]
-        else:
-            text = text.rstrip("\n") + f"\n\n{HEADING}\n\n{block}\n"
-    with open(path, "w") as f:
-        f.write(text)
+        write_block(path, begin=begin, end=end, heading=HEADING, command=cmd, report=reports[part])
 
 
 if __name__ == "__main__":
