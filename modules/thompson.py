@@ -140,7 +140,7 @@ class ThompsonSampling(BanditAgent):
 
     Samples are continuous, so ties have probability zero (``ties="first"``). Beta draws use ``sample_beta`` with
     ``method=sampler``: ``"cheng"`` (default, about 2.2 uniforms per arm and instance) or ``"gamma"`` (about 4.1),
-    or ``sampler="fused"``: Cheng's BB and the argmax in one C++ kernel (``thompson_kernel.beta_argmax``, built on
+    or ``sampler="fused"``: Cheng's BB and the argmax in one C++ kernel (``thompson_kernel.thompson_argmax``, built on
     first use; CPU, float32, needs ``alpha, beta >= 1``; on other devices, and for ``prior="gaussian"``, the tensor
     samplers run instead; about 5x faster per step on one thread). All three are exact, with different random
     streams.

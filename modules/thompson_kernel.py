@@ -161,19 +161,17 @@ def _load():
     return _module
 
 
-def beta_argmax(a: Tensor, b: Tensor, generator: torch.Generator | None = None, *,
-                check: bool = True) -> tuple[Tensor, Tensor]:
+def beta_argmax(a: Tensor, b: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
     """``theta ~ Beta(a, b)`` for every entry of ``a, b [*B, K]`` (CPU, computed in float32; ``a, b >= 1``) and
     ``argmax_k theta[..., k]`` ``[*B]`` (int64), from one call of the fused kernel. Two seeds are drawn from
-    ``generator`` per call (``None``: torch's global generator). ``check=False`` skips the ``a, b >= 1`` test (for
-    callers that guarantee it)."""
+    ``generator`` per call (``None``: torch's global generator)."""
     if a.shape != b.shape or a.ndim < 1:
         raise ValueError(f"a and b must have the same shape [*B, K]; got {tuple(a.shape)} and {tuple(b.shape)}")
     if a.device.type != "cpu" or b.device.type != "cpu":
         raise ValueError("the fused Thompson kernel runs on CPU; on other devices use sample_beta (sampler='cheng')")
     lead, k = a.shape[:-1], a.shape[-1]
     a2, b2 = _rows(a, k), _rows(b, k)
-    if check and a2.numel() and not float(torch.minimum(a2, b2).amin()) >= 1:
+    if a2.numel() and not float(torch.minimum(a2, b2).amin()) >= 1:
         raise ValueError("the fused kernel samples Beta(a, b) with a, b >= 1 (Cheng's BB); got a smaller or NaN "
                          "parameter: use sample_beta, which also covers min(a, b) < 1")
     return _call(a2, b2, 0.0, 0.0, False, generator, lead)
