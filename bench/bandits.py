@@ -5,7 +5,8 @@
     python bench/bandits.py --skip-regret --update-results bench/RESULTS.md   # rewrite the throughput block only
 
 Throughput. rlblocks runs a batch of 1000 independent instances through ``run_bandit`` (the tensor fast path), so
-one step makes 1000 decisions; mabwiser (a peer, ``pip install mabwiser``) makes one decision per
+one step makes 1000 decisions (UCB1 and Thompson: the agents' fused C++ kernels on ``BanditEnv(fused=True)``; the
+"tensor" / "cheng" rows: tensor ops only); mabwiser (a peer, ``pip install mabwiser``) makes one decision per
 ``predict`` + ``partial_fit``. The two are measured in alternating chunks in the same process (``--rounds`` pairs),
 so that load from other processes hits both alike; the table gives the median rate of each and the median, min and
 max of the per-round ratio. Torch runs on one thread (``torch.set_num_threads(1)``) and numpy's BLAS too
@@ -39,7 +40,7 @@ from rlblocks.modules.linucb import LinUCB
 from rlblocks.modules.thompson import ThompsonSampling
 
 K, DIM, GAP = 10, 10, 0.1
-TARGETS = {"UCB1": 2300.0, "Thompson": 340.0, "Thompson cheng": 340.0}
+TARGETS = {"UCB1": 2300.0, "UCB1 tensor": 2300.0, "Thompson": 340.0, "Thompson cheng": 340.0}
 RATIO_TARGET = 1000.0
 HEADING = "## Bandits (issue 5)"
 MARKERS = {part: (f"<!-- bench/bandits.py {part}: begin -->", f"<!-- bench/bandits.py {part}: end -->")
@@ -50,13 +51,23 @@ def _ours(name: str, instances: int, seed: int):
     if name.startswith("LinUCB"):  # "LinUCB": compiled kernels; "LinUCB eager": without torch.compile
         agent = LinUCB(K, DIM, (instances,), seed=seed, compile=name == "LinUCB")
         return ContextualBanditEnv.random(K, DIM, (instances,), seed=seed), agent
-    return BanditEnv.with_gap(K, GAP, (instances,), seed=seed), _agent(name, instances, seed)
+    return _env(name, instances, seed), _agent(name, instances, seed)
+
+
+def _fused(name: str) -> bool:
+    return name in ("UCB1", "Thompson")
+
+
+def _env(name: str, instances: int, seed: int, best_mean: float = 0.5) -> BanditEnv:
+    """The fused agents run on ``BanditEnv(fused=True)`` (C++ pulls), the tensor ones on the tensor env."""
+    return BanditEnv.with_gap(K, GAP, (instances,), best_mean=best_mean, seed=seed, fused=_fused(name))
 
 
 def _agent(name: str, instances: int, seed: int):
-    """"UCB1"; "Thompson" (the fused C++ sampler, ``sampler="fused"``); "Thompson cheng" (tensor ops)."""
-    if name == "UCB1":
-        return UCB1(K, (instances,), seed=seed)
+    """"UCB1" (``fused=True``: C++ choice and update), "UCB1 tensor" (tensor ops); "Thompson" (the fused C++
+    sampler and update, ``sampler="fused"``), "Thompson cheng" (tensor ops)."""
+    if name.startswith("UCB1"):
+        return UCB1(K, (instances,), seed=seed, fused=_fused(name))
     return ThompsonSampling(K, (instances,), seed=seed, sampler="cheng" if name == "Thompson cheng" else "fused")
 
 
@@ -117,7 +128,7 @@ def throughput(name: str, instances: int, steps: int, rounds: int, peer_decision
 
 def regret(name: str, horizon: int, runs: int, best_mean: float, seed: int = 0) -> tuple[torch.Tensor, float]:
     """The final regret of each of ``runs`` runs (one batch; env and agent seeded with ``seed``), and the wall s."""
-    env = BanditEnv.with_gap(K, GAP, (runs,), best_mean=best_mean, seed=seed)
+    env = _env(name, runs, seed, best_mean)
     agent = _agent(name, runs, seed)
     start = time.perf_counter()
     final = run_bandit(env, agent, horizon, record_every=horizon, progress=True)["regret"][:, -1]
@@ -153,9 +164,11 @@ def main(argv=None) -> dict[str, str]:
     parser.add_argument("--best-means", type=float, nargs="+", default=[0.5], help="best arm means to test")
     parser.add_argument("--skip-regret", action="store_true")
     parser.add_argument("--skip-throughput", action="store_true")
-    parser.add_argument("--agents", nargs="+", default=["UCB1", "Thompson", "Thompson cheng", "LinUCB", "LinUCB eager"],
-                        help="throughput agents ('Thompson': sampler='fused', 'Thompson cheng': the tensor sampler; "
-                             "'LinUCB': compile=True, 'LinUCB eager': compile=False)")
+    parser.add_argument("--agents", nargs="+",
+                        default=["UCB1", "UCB1 tensor", "Thompson", "Thompson cheng", "LinUCB", "LinUCB eager"],
+                        help="throughput agents ('UCB1': fused=True on BanditEnv(fused=True), 'UCB1 tensor': both "
+                             "tensor ops; 'Thompson': sampler='fused' on the fused env, 'Thompson cheng': the tensor "
+                             "sampler and env; 'LinUCB': compile=True, 'LinUCB eager': compile=False)")
     parser.add_argument("--regret-agents", nargs="+", default=["UCB1", "Thompson"], help="regret agents")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0],
                         help="seeds of the regret batches (env and agent); each seed is a batch of --runs runs")
@@ -170,7 +183,8 @@ def main(argv=None) -> dict[str, str]:
     reports = {}
 
     rows = []
-    peer_decisions = {"UCB1": 300, "Thompson": 300, "Thompson cheng": 300, "LinUCB": 60, "LinUCB eager": 60}
+    peer_decisions = {"UCB1": 300, "UCB1 tensor": 300, "Thompson": 300, "Thompson cheng": 300, "LinUCB": 60,
+                      "LinUCB eager": 60}
     load = os.getloadavg()[0]
     with _one_blas_thread():
         for name in () if args.skip_throughput else args.agents:
@@ -208,8 +222,9 @@ def main(argv=None) -> dict[str, str]:
                     print(rows[-1], flush=True)
         reports["regret"] = "\n".join([
             f"Expected regret at T = {horizon:,}, K = {K} Bernoulli arms, gap {GAP}; each seed is a batch of {runs} "
-            "runs (mean +- s.e., median, 95th percentile and max of the runs). Thompson: `sampler='fused'`; "
-            "Thompson cheng: the tensor sampler (same law, another random stream).",
+            "runs (mean +- s.e., median, 95th percentile and max of the runs). UCB1 and Thompson: the fused C++ "
+            "kernels (`fused=True`, `sampler='fused'`) on `BanditEnv(fused=True)`; UCB1 tensor / Thompson cheng: "
+            "tensor ops on the tensor env (the same laws, other random streams).",
             "",
             "| agent | means (best vs others) | seed | regret | median | p95 | max | target (mean of a batch) | "
             "wall s |",

@@ -32,6 +32,8 @@ from torch import Tensor
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from . import bandit_kernels
+
 __all__ = ["BanditEnv", "ContextualBanditEnv"]
 
 
@@ -65,6 +67,7 @@ class _BanditBase(EnvBase):
 
     # --- randomness -------------------------------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
+        self._stream = None  # BanditEnv(fused=True): [key, counter], the key drawn from rng at the first pull
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(_seed_from_global() if seed is None else int(seed))
 
@@ -126,12 +129,14 @@ class BanditEnv(_BanditBase):
         noise_std: the Gaussian arms' standard deviation sigma.
         common_random_numbers: draw the noise of all ``K`` arms every step (see the module docstring).
         seed: seeds the env's ``torch.Generator``; ``None`` draws it from torch's global RNG.
+        fused: Bernoulli pulls on CPU in one C++ call (``bandit_kernels``, built on first use), from a SplitMix64
+            stream keyed by a number drawn from the generator: the same law as the tensor path, another stream.
 
     ``pull(action)`` is the tensor fast path behind ``step``; ``optimal_mean [*B]`` and ``gaps [*B, K]`` are exposed.
     """
 
     def __init__(self, means: Tensor | Sequence, *, distribution: str = "bernoulli", noise_std: float = 1.0,
-                 common_random_numbers: bool = False, seed: int | None = None, device=None):
+                 common_random_numbers: bool = False, seed: int | None = None, device=None, fused: bool = False):
         means = torch.as_tensor(means)
         means = means.to(device=device, dtype=means.dtype if means.is_floating_point() else torch.get_default_dtype())
         if means.ndim < 1 or means.shape[-1] < 2:
@@ -147,6 +152,12 @@ class BanditEnv(_BanditBase):
             bool(common_random_numbers)
         self.register_buffer("means", means)
         self._optimal = None
+        self.fused = bool(fused)
+        if self.fused:
+            if distribution != "bernoulli" or common_random_numbers:
+                raise ValueError("fused=True pulls Bernoulli arms without common random numbers; build this env "
+                                 "with fused=False")
+            bandit_kernels.load()
 
     @classmethod
     def with_gap(cls, num_arms: int, gap: float, batch_size: Sequence[int] = (), *, best_mean: float = 0.5,
@@ -173,8 +184,13 @@ class BanditEnv(_BanditBase):
 
     def pull(self, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Pull ``action [*B]`` everywhere; returns ``(reward, chosen_mean, optimal_mean)``, each ``[*B]``."""
+        means = self._buffers["means"]  # _buffers: Module.__getattr__ is slow in a hot loop
+        if self.fused and action.shape == self._shape:
+            pulled = self._pull_fused(means, action)
+            if pulled is not None:
+                return (*pulled, self._optimal_of(means))
         a = self._check_action(action).unsqueeze(-1)
-        means, g = self._buffers["means"], self._gen()  # _buffers: Module.__getattr__ is slow in a hot loop
+        g = self._gen()
         chosen = means.gather(-1, a).squeeze(-1)
         if self.common_random_numbers:
             draw = torch.rand if self.distribution == "bernoulli" else torch.randn
@@ -187,9 +203,22 @@ class BanditEnv(_BanditBase):
         else:
             reward = torch.randn(chosen.shape, generator=g, device=self.device, dtype=means.dtype)
             reward = reward.mul_(self.noise_std).add_(chosen)
+        return reward, chosen, self._optimal_of(means)
+
+    def _optimal_of(self, means: Tensor) -> Tensor:
         if self._optimal is None or self._optimal[0] != (means._version, means.device):  # cache mu* [*B]
             self._optimal = ((means._version, means.device), means.amax(-1))
-        return reward, chosen, self._optimal[1]
+        return self._optimal[1]
+
+    def _pull_fused(self, means: Tensor, action: Tensor) -> tuple[Tensor, Tensor] | None:
+        stream = self._stream
+        if stream is None:
+            key = int(torch.randint(-(2**63), 2**63 - 1, (), generator=self._gen(), device=self.device))
+            self._stream = stream = [key, 0]
+        pulled = bandit_kernels.bernoulli_pull(means, action, stream[0], stream[1])
+        if pulled is not None:
+            stream[1] += pulled[0].numel()
+        return pulled
 
 
 class ContextualBanditEnv(_BanditBase):

@@ -30,6 +30,8 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
+from . import count_kernels
+
 __all__ = ["BanditAgent", "EpsilonGreedy", "UCB1"]
 
 
@@ -47,14 +49,24 @@ class BanditAgent(TensorDictModuleBase):
 
     Subclasses implement ``scores(context) -> [*B, K]`` (the arm indices that ``select`` maximises) and extend
     ``reset``/``observe`` for extra state. ``uses_context`` agents read the context key in ``forward``/``update``.
+
+    ``fused=True`` runs the one-step ``observe`` on CPU (and ``UCB1.select`` with ``ties="first"``) as C++ kernels
+    (``count_kernels``: built on first use, ~30 s once per machine, with Linux, a C++ compiler and ninja). The fused
+    observe also rejects non-finite rewards and arms outside ``[0, K)``; multi-step ``[*B, T]`` updates and other
+    devices take the tensor path.
     """
 
     uses_context = False
     default_ties = "first"
+    reward_bounds: tuple[float, float] | None = None  # rewards outside raise in observe (None: any finite reward)
+    _index = None  # UCB1's count_kernels.UCBIndex with fused=True
 
     def __init__(self, num_arms: int, batch_size: Sequence[int] = (), *, ties: str | None = None,
-                 seed: int | None = None, device=None, dtype: torch.dtype | None = None):
+                 seed: int | None = None, device=None, dtype: torch.dtype | None = None, fused: bool = False):
         super().__init__()
+        self.fused = bool(fused)
+        if self.fused:  # build (or load) the C++ kernels now, so that a missing compiler is said at construction
+            count_kernels.load()
         if not isinstance(num_arms, int) or num_arms < 2:
             raise ValueError(f"num_arms must be an int >= 2; got {num_arms!r}")
         self.ties = self.default_ties if ties is None else ties
@@ -145,8 +157,32 @@ class BanditAgent(TensorDictModuleBase):
 
     def observe(self, action: Tensor, reward: Tensor, context: Tensor | None = None) -> None:
         """Record rewards: ``n_a += 1``, ``S_a += r`` for each (action, reward) pair, ``[*B]`` or ``[*B, T]``; the
-        rounds observed so far, ``t = sum_a n_a`` (equal across instances), are the int ``plays``."""
+        rounds observed so far, ``t = sum_a n_a`` (equal across instances), are the int ``plays``. With
+        ``fused=True`` a one-step update on CPU is one C++ call that also rejects non-finite rewards."""
+        if self.fused and self._observe_fused(action, reward):
+            return
+        self._check_rewards(reward)
         self._count(*self._check_step(action, reward)[1:])
+
+    def _check_rewards(self, reward: Tensor) -> None:
+        """The tensor path's check of ``reward_bounds`` (one sync); the fused kernel checks them itself."""
+        if self.reward_bounds is not None:
+            lo, hi = torch.stack(torch.aminmax(torch.as_tensor(reward).detach())).tolist()
+            if lo < self.reward_bounds[0] or hi > self.reward_bounds[1]:
+                raise ValueError(f"{type(self).__name__} needs rewards in {list(self.reward_bounds)}; got [{lo}, {hi}]"
+                                 f"{self._bounds_hint}")
+
+    _bounds_hint = ""
+
+    def _observe_fused(self, action: Tensor, reward: Tensor) -> bool:
+        """One step ``[*B]`` through ``count_kernels.observe_counts``; False (nothing done) where it does not apply."""
+        b = self.batch_size
+        if action.shape != b or reward.shape != b or not count_kernels.observe_counts(
+                self._buffers["counts"], self._buffers["sums"], action, reward, self.reward_bounds, self._index,
+                self._bounds_hint):
+            return False
+        self.__dict__["plays"] += 1
+        return True
 
     def _count(self, index: Tensor, r: Tensor) -> None:
         ones = self._ones
@@ -232,6 +268,8 @@ class UCB1(BanditAgent):
             raise ValueError(f"c must be > 0 (c = 0 is greedy: use EpsilonGreedy(epsilon=0)); got {c}")
         super().__init__(num_arms, batch_size, **kwargs)
         self.c = float(c)
+        if self.fused and self.ties == "first":  # ties="random" keeps the tensor choice (observe is fused)
+            self._index = count_kernels.UCBIndex(self.counts.dtype)
 
     def _width(self) -> float:
         # t >= 2 inside the log only matters while some arm is unplayed, where n_a = 0 scores +inf anyway.
@@ -242,6 +280,10 @@ class UCB1(BanditAgent):
         return (sums / counts.clamp_min(1)).add_(counts.rsqrt(), alpha=self._width())  # +inf where n_a = 0
 
     def select(self, context: Tensor | None = None) -> Tensor:
-        # argmax_a S_a/n_a + w n_a^(-1/2) = argmax_a n_a^(-1/2) + (S_a/n_a) / w for w > 0: one fused op fewer.
         counts, sums = self._buffers["counts"], self._buffers["sums"]
+        if self._index is not None:
+            chosen = self._index.select(counts, sums, self._width())
+            if chosen is not None:
+                return chosen
+        # argmax_a S_a/n_a + w n_a^(-1/2) = argmax_a n_a^(-1/2) + (S_a/n_a) / w for w > 0: one fused op fewer.
         return self.argmax(torch.addcdiv(counts.rsqrt(), sums, counts.clamp_min(1), value=1.0 / self._width()))

@@ -92,6 +92,9 @@ class LinUCB(BanditAgent):
             raise ValueError(f"dim (the context size d) must be an int >= 1; got {dim!r}")
         if not (alpha >= 0 and l2 > 0):
             raise ValueError(f"need alpha >= 0 and l2 > 0 (the ridge lambda); got alpha={alpha}, l2={l2}")
+        if kwargs.get("fused"):
+            raise ValueError("LinUCB has no fused C++ kernels (fused=True is for the count-based agents): use "
+                             "compile=True for its torch.compile'd kernels")
         super().__init__(num_arms, batch_size, **kwargs)
         self.dim, self.alpha, self.l2, self.compiled = dim, float(alpha), float(l2), bool(compile)
         dev, dt = self.device, self.counts.dtype

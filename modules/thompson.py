@@ -143,12 +143,13 @@ class ThompsonSampling(BanditAgent):
     or ``sampler="fused"``: Cheng's BB and the argmax in one C++ kernel (``thompson_kernel.thompson_argmax``, built on
     first use; CPU, float32, needs ``alpha, beta >= 1``; on other devices, and for ``prior="gaussian"``, the tensor
     samplers run instead; about 5x faster per step on one thread). All three are exact, with different random
-    streams.
+    streams. ``fused`` (default: ``sampler == "fused"``) runs the one-step ``observe`` as a C++ kernel too
+    (``BanditAgent``), which checks the [0, 1] bound of ``prior="beta"`` without a sync.
     """
 
     def __init__(self, num_arms: int, batch_size: Sequence[int] = (), *, prior: str = "beta", alpha: float = 1.0,
                  beta: float = 1.0, prior_mean: float = 0.0, prior_std: float = 1.0, noise_std: float = 1.0,
-                 sampler: str = "cheng", **kwargs):
+                 sampler: str = "cheng", fused: bool | None = None, **kwargs):
         if prior not in ("beta", "gaussian"):
             raise ValueError(f"prior must be 'beta' (Bernoulli rewards) or 'gaussian'; got {prior!r}")
         if sampler not in ("cheng", "gamma", "fused"):
@@ -158,17 +159,12 @@ class ThompsonSampling(BanditAgent):
                              "use sampler='cheng'")
         if not (alpha > 0 and beta > 0 and prior_std > 0 and noise_std > 0):
             raise ValueError("alpha, beta, prior_std and noise_std must be > 0")
-        super().__init__(num_arms, batch_size, **kwargs)
+        super().__init__(num_arms, batch_size, fused=sampler == "fused" if fused is None else fused, **kwargs)
         self.prior, self.alpha, self.beta, self.sampler = prior, float(alpha), float(beta), sampler
+        self.reward_bounds = (0.0, 1.0) if prior == "beta" else None
         self.prior_mean, self.prior_std, self.noise_std = float(prior_mean), float(prior_std), float(noise_std)
 
-    def observe(self, action: Tensor, reward: Tensor, context: Tensor | None = None) -> None:
-        if self.prior == "beta":
-            lo, hi = torch.stack(torch.aminmax(torch.as_tensor(reward).detach())).tolist()  # one sync
-            if lo < 0 or hi > 1:
-                raise ValueError(f"prior='beta' needs rewards in [0, 1]; got [{lo}, {hi}]. Use prior='gaussian' "
-                                 f"for unbounded rewards")
-        super().observe(action, reward, context)
+    _bounds_hint = " (prior='beta'): use prior='gaussian' for unbounded rewards"
 
     def posterior(self) -> tuple[Tensor, Tensor]:
         """``(alpha_a, beta_a)`` for ``prior="beta"``, ``(m_a, 1/sqrt(tau_a))`` for ``"gaussian"``, each ``[*B, K]``."""

@@ -18,12 +18,10 @@ the caller's ``torch.Generator``, so a seeded agent replays exactly.
 
 from __future__ import annotations
 
-import hashlib
-import platform
-import shutil
-
 import torch
 from torch import Tensor
+
+from .._native import build, native_available
 
 __all__ = ["beta_argmax", "fused_kernel_available", "thompson_argmax"]
 
@@ -135,29 +133,15 @@ _module = None
 
 
 def fused_kernel_available() -> bool:
-    """Whether the kernel can be built here: x86-64 or aarch64 Linux with a C++ compiler and ninja on the PATH."""
-    return platform.system() == "Linux" and shutil.which("ninja") is not None and \
-        (shutil.which("c++") is not None or shutil.which("g++") is not None)
+    """Whether the kernel can be built here: Linux with a C++ compiler and ninja on the PATH."""
+    return native_available()
 
 
 def _load():
     global _module
     if _module is None:
-        if not fused_kernel_available():
-            raise RuntimeError("ThompsonSampling(sampler='fused') builds a C++ kernel on first use and needs Linux, "
-                               "a C++ compiler and ninja (`pip install ninja`); use sampler='cheng' otherwise")
-        from torch.utils.cpp_extension import load_inline
-
-        # The name keys torch's extension cache: a new source, flags, torch or CPU builds anew (-march=native).
-        cpu = platform.processor() or platform.machine()
-        try:
-            with open("/proc/cpuinfo") as f:
-                cpu += next((ln for ln in f if ln.startswith("flags")), "")
-        except OSError:
-            pass
-        key = hashlib.sha1("\0".join([_SOURCE, *_FLAGS, torch.__version__, cpu]).encode()).hexdigest()[:12]
-        _module = load_inline(f"rlblocks_thompson_bb_{key}", cpp_sources=_SOURCE, functions=["beta_argmax"],
-                              extra_cflags=_FLAGS, extra_ldflags=["-lmvec"], verbose=False)
+        _module = build("rlblocks_thompson_bb", _SOURCE, ["beta_argmax"], _FLAGS, ["-lmvec"],
+                        what="ThompsonSampling(sampler='fused')", fallback="use sampler='cheng' otherwise")
     return _module
 
 

@@ -1,0 +1,53 @@
+"""Building rlblocks' small C++ CPU kernels on first use (``torch.utils.cpp_extension.load_inline``).
+
+Each kernel module (``modules.thompson_kernel``, ``modules.count_kernels``, ``envs.bandit_kernels``) hands its
+source and flags to ``build``. The extension's name is a hash of the source, the flags, torch's version and the
+CPU's flags, so torch's extension cache (``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``) builds
+anew when any of them changes (``-march=native``) and otherwise loads the build of an earlier process in about a
+second.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import platform
+import shutil
+
+import torch
+
+__all__ = ["build", "native_available"]
+
+_built: dict[str, object] = {}
+
+
+def native_available() -> bool:
+    """Whether the kernels can be built here: Linux with a C++ compiler and ninja on the PATH."""
+    return platform.system() == "Linux" and shutil.which("ninja") is not None and \
+        (shutil.which("c++") is not None or shutil.which("g++") is not None)
+
+
+def _cpu_signature() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu += next((ln for ln in f if ln.startswith("flags")), "")
+    except OSError:
+        pass
+    return cpu
+
+
+def build(name: str, source: str, functions: list[str], flags: list[str], ldflags: list[str] = (), *,
+          what: str, fallback: str):
+    """The compiled extension ``name`` (built or loaded once per process). ``what`` names the feature that needs
+    it and ``fallback`` what to use instead, for the error raised when the kernels cannot be built here."""
+    key = hashlib.sha1("\0".join([source, *flags, *ldflags, torch.__version__, _cpu_signature()]).encode())
+    full = f"{name}_{key.hexdigest()[:12]}"
+    if full not in _built:
+        if not native_available():
+            raise RuntimeError(f"{what} builds a C++ kernel on first use and needs Linux, a C++ compiler and ninja "
+                               f"(`pip install ninja`); {fallback}")
+        from torch.utils.cpp_extension import load_inline
+
+        _built[full] = load_inline(full, cpp_sources=source, functions=functions, extra_cflags=list(flags),
+                                   extra_ldflags=list(ldflags), verbose=False)
+    return _built[full]
