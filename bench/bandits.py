@@ -5,8 +5,9 @@
     python bench/bandits.py --skip-regret --update-results bench/RESULTS.md   # rewrite the throughput block only
 
 Throughput. rlblocks runs a batch of 1000 independent instances through ``run_bandit`` (the tensor fast path), so
-one step makes 1000 decisions (UCB1 and Thompson: the agents' fused C++ kernels on ``BanditEnv(fused=True)``; the
-"tensor" / "cheng" rows: tensor ops only); mabwiser (a peer, ``pip install mabwiser``) makes one decision per
+one step makes 1000 decisions (UCB1 and Thompson: the agents' fused C++ kernels on ``BanditEnv(fused=True)``;
+LinUCB: its ``torch.compile``d kernels on ``ContextualBanditEnv(fused=True)``; the "tensor" / "cheng" / "eager" rows:
+tensor ops only); mabwiser (a peer, ``pip install mabwiser``) makes one decision per
 ``predict`` + ``partial_fit``. The two are measured in alternating chunks in the same process (``--rounds`` pairs),
 so that load from other processes hits both alike; the table gives the median rate of each and the median, min and
 max of the per-round ratio. Torch runs on one thread (``torch.set_num_threads(1)``) and numpy's BLAS too
@@ -48,9 +49,9 @@ MARKERS = {part: (f"<!-- bench/bandits.py {part}: begin -->", f"<!-- bench/bandi
 
 
 def _ours(name: str, instances: int, seed: int):
-    if name.startswith("LinUCB"):  # "LinUCB": compiled kernels; "LinUCB eager": without torch.compile
+    if name.startswith("LinUCB"):  # "LinUCB": compiled kernels on the fused env; "LinUCB eager": tensor ops only
         agent = LinUCB(K, DIM, (instances,), seed=seed, compile=name == "LinUCB")
-        return ContextualBanditEnv.random(K, DIM, (instances,), seed=seed), agent
+        return ContextualBanditEnv.random(K, DIM, (instances,), seed=seed, fused=name == "LinUCB"), agent
     return _env(name, instances, seed), _agent(name, instances, seed)
 
 
@@ -168,7 +169,8 @@ def main(argv=None) -> dict[str, str]:
                         default=["UCB1", "UCB1 tensor", "Thompson", "Thompson cheng", "LinUCB", "LinUCB eager"],
                         help="throughput agents ('UCB1': fused=True on BanditEnv(fused=True), 'UCB1 tensor': both "
                              "tensor ops; 'Thompson': sampler='fused' on the fused env, 'Thompson cheng': the tensor "
-                             "sampler and env; 'LinUCB': compile=True, 'LinUCB eager': compile=False)")
+                             "sampler and env; 'LinUCB': compile=True on the fused env, 'LinUCB eager': "
+                             "compile=False on the tensor env)")
     parser.add_argument("--regret-agents", nargs="+", default=["UCB1", "Thompson"], help="regret agents")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0],
                         help="seeds of the regret batches (env and agent); each seed is a batch of --runs runs")

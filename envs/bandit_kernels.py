@@ -1,5 +1,10 @@
-"""A fused CPU kernel for ``BanditEnv(fused=True)``: one Bernoulli pull of every instance in one C++ call (the arm
-check, ``mu_{a_i}`` and the reward), built on first use (see ``rlblocks._native``).
+"""Fused CPU kernels for the bandit envs with ``fused=True``, built on first use (see ``rlblocks._native``):
+
+* ``bernoulli_pull`` (``BanditEnv``): one pull of every instance in one C++ call (the arm check, ``mu_{a_i}``, the
+  reward);
+* ``contextual_pull`` (``ContextualBanditEnv``): ``mu_a = x^T theta_a`` for every arm, the reward
+  ``mu_{a_i} + sigma z``, ``mu*`` and the next context, in one call; normals by Box-Muller (Box & Muller 1958) in
+  double from the same kind of stream, vectorised with glibc's vector ``log`` / ``sin`` / ``cos``.
 
 Uniforms come from SplitMix64 (Steele, Lea & Flood 2014, "Fast splittable pseudorandom number generators"; it
 passes TestU01's BigCrush) at a counter: the ``j``-th number of the stream is ``z_j = mix64(key + j * 0x9E3779B97F4A
@@ -15,11 +20,13 @@ from torch import Tensor
 
 from .._native import build
 
-__all__ = ["bernoulli_pull", "load"]
+__all__ = ["bernoulli_pull", "contextual_pull", "load"]
 
 _SOURCE = r"""
 #include <torch/extension.h>
+#include <cmath>
 #include <cstdint>
+#include <vector>
 
 static inline uint64_t mix64(uint64_t z) {
   z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ULL;
@@ -62,17 +69,111 @@ std::vector<torch::Tensor> bernoulli_pull(torch::Tensor means, torch::Tensor act
   });
   return {reward, chosen};
 }
+
+// Standard normals out[0 .. 2 pairs) by Box-Muller in double: pair p takes the words z = mix64(base + p G) and
+// w = mix64(z), u1 = ((z >> 11) + 1/2) 2^-53 in (0, 1), u2 = (w >> 11) 2^-53, and gives r cos(2 pi u2) and
+// r sin(2 pi u2) with r = sqrt(-2 ln u1), as out[p] and out[pairs + p] (|normal| <= 8.6: the tail beyond has
+// probability 1e-17).
+static void normals(double* out, int64_t pairs, uint64_t base) {
+  #pragma omp simd
+  for (int64_t p = 0; p < pairs; ++p) {
+    const uint64_t z = mix64(base + (uint64_t)p * 0x9E3779B97F4A7C15ULL);
+    const uint64_t w = mix64(z);
+    const double u1 = ((double)(z >> 11) + 0.5) * 0x1.0p-53;
+    const double u2 = (double)(w >> 11) * 0x1.0p-53;
+    const double r = std::sqrt(-2.0 * std::log(u1));
+    const double angle = 6.283185307179586 * u2;
+    out[p] = r * std::cos(angle);  // the halves apart: gcc vectorises cos, not an interleaved sincos
+    out[pairs + p] = r * std::cos(angle - 1.5707963267948966);
+  }
+}
+
+// Lanes are instances: theta_t [K, d, N] and x_t [d, N] (arm-major copies), so mu_j = sum_c theta_t[j, c] x_t[c]
+// is d contiguous multiply-adds over N per arm.
+template <typename T>
+static void contextual_rows(const T* theta_t, const T* x_t, const int64_t* a, const double* z, T* reward, T* chosen,
+                            T* optimal, T* next, T* next_t, int64_t rows, int64_t k, int64_t d, T noise_std,
+                            bool sphere) {
+  std::vector<T> mu(rows);
+  T* m = mu.data();
+  for (int64_t j = 0; j < k; ++j) {
+    #pragma omp simd
+    for (int64_t i = 0; i < rows; ++i) m[i] = 0;
+    for (int64_t c = 0; c < d; ++c) {
+      const T* th = theta_t + (j * d + c) * rows;
+      const T* xc = x_t + c * rows;
+      #pragma omp simd
+      for (int64_t i = 0; i < rows; ++i) m[i] += th[i] * xc[i];
+    }
+    #pragma omp simd
+    for (int64_t i = 0; i < rows; ++i) {
+      optimal[i] = (j == 0 || m[i] > optimal[i]) ? m[i] : optimal[i];
+      chosen[i] = a[i] == j ? m[i] : chosen[i];
+    }
+  }
+  #pragma omp simd
+  for (int64_t i = 0; i < rows; ++i) reward[i] = chosen[i] + noise_std * (T)z[i];
+  const double* zc = z + rows;
+  const double scale = 1.0 / std::sqrt((double)d);
+  for (int64_t i = 0; i < rows; ++i) {
+    const double* zi = zc + i * d;
+    double norm = 0;
+    for (int64_t c = 0; c < d; ++c) norm += zi[c] * zi[c];
+    const double f = sphere ? 1.0 / std::sqrt(norm) : scale;
+    for (int64_t c = 0; c < d; ++c) {
+      const T v = (T)(zi[c] * f);
+      next[i * d + c] = v;
+      next_t[c * rows + i] = v;
+    }
+  }
+}
+
+// {reward, chosen, optimal, next context [*B, d], its transpose [d, N]} for a pull of every instance at the context
+// whose transpose is x_t [d, N], with theta_t = theta as [K, d, N]; {} when the inputs are not for the kernel; {bad
+// row} when an arm index is outside [0, K). Uses the normal pairs counter .. counter + ceil(N (d + 1) / 2) - 1 (the
+// caller advances its counter by that many).
+std::vector<torch::Tensor> contextual_pull(torch::Tensor theta_t, torch::Tensor x_t, torch::Tensor action,
+                                           double noise_std, bool sphere, int64_t key, int64_t counter) {
+  const auto t = theta_t.scalar_type();
+  if (!theta_t.device().is_cpu() || !(t == torch::kFloat || t == torch::kDouble) || !theta_t.is_contiguous() ||
+      theta_t.dim() != 3 || !x_t.device().is_cpu() || x_t.scalar_type() != t || !x_t.is_contiguous() ||
+      x_t.dim() != 2) return {};
+  const int64_t k = theta_t.size(0), d = theta_t.size(1), rows = theta_t.size(2);
+  if (x_t.size(0) != d || x_t.size(1) != rows || action.scalar_type() != torch::kLong || !action.device().is_cpu() ||
+      !action.is_contiguous() || action.numel() != rows) return {};
+  const int64_t* a = action.data_ptr<int64_t>();
+  for (int64_t i = 0; i < rows; ++i) {
+    if (a[i] < 0 || a[i] >= k) return {torch::full({1}, i, action.options())};
+  }
+  const int64_t pairs = (rows * (d + 1) + 1) / 2;
+  std::vector<double> z(2 * pairs);
+  normals(z.data(), pairs, (uint64_t)key + (uint64_t)counter * 0x9E3779B97F4A7C15ULL);
+  auto reward = torch::empty({rows}, theta_t.options());
+  auto chosen = torch::empty({rows}, theta_t.options());
+  auto optimal = torch::empty({rows}, theta_t.options());
+  auto next = torch::empty({rows, d}, theta_t.options());
+  auto next_t = torch::empty({d, rows}, theta_t.options());
+  AT_DISPATCH_FLOATING_TYPES(t, "contextual_pull", [&] {
+    contextual_rows<scalar_t>(theta_t.data_ptr<scalar_t>(), x_t.data_ptr<scalar_t>(), a, z.data(),
+                              reward.data_ptr<scalar_t>(), chosen.data_ptr<scalar_t>(), optimal.data_ptr<scalar_t>(),
+                              next.data_ptr<scalar_t>(), next_t.data_ptr<scalar_t>(), rows, k, d, (scalar_t)noise_std,
+                              sphere);
+  });
+  return {reward, chosen, optimal, next, next_t};
+}
 """
 
-_FLAGS = ["-O3", "-march=native", "-fopenmp-simd"]
+# -ffast-math lets gcc call glibc's vector log / sin / cos (libmvec) in the Box-Muller loop; every input there is
+# finite (u1 in (0, 1)), and the Bernoulli comparison is exact either way.
+_FLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp-simd"]
 _module = None
 
 
 def _load():
     global _module
     if _module is None:
-        _module = build("rlblocks_bandit_env", _SOURCE, ["bernoulli_pull"], _FLAGS,
-                        what="BanditEnv(fused=True)", fallback="build it with fused=False otherwise")
+        _module = build("rlblocks_bandit_env", _SOURCE, ["bernoulli_pull", "contextual_pull"], _FLAGS, ["-lmvec"],
+                        what="a bandit env with fused=True", fallback="build it with fused=False otherwise")
     return _module
 
 
@@ -92,4 +193,22 @@ def bernoulli_pull(means: Tensor, action: Tensor, key: int, counter: int) -> tup
         i = int(out[0])
         raise ValueError(f"action {int(action.reshape(-1)[i])} at instance {i} (flat index into batch_size "
                          f"{tuple(means.shape[:-1])}) is not an arm index in [0, {means.shape[-1]})")
+    return None
+
+
+def contextual_pull(theta_t: Tensor, context_t: Tensor, action: Tensor, noise_std: float, sphere: bool, key: int,
+                    counter: int) -> tuple[Tensor, ...] | None:
+    """``(reward, mu_a, mu*, next context [N, d], its transpose [d, N])`` ``[N]`` for ``theta_t [K, d, N]`` (theta
+    arm-major), the context's transpose ``context_t [d, N]`` and ``action [N]`` (CPU, float32/float64, contiguous):
+    ``mu_a = x^T theta_a``, ``reward = mu_a + noise_std z_0`` and the next context ``z / ||z||`` (``sphere``) or
+    ``z / sqrt(d)``, from the normals of pairs ``counter ..`` of the stream ``key`` (the caller advances its counter
+    by ``ceil(N (d + 1) / 2)``); None where the kernel does not apply. An arm outside ``[0, K)`` raises
+    ``ValueError`` and draws nothing."""
+    out = (_module or _load()).contextual_pull(theta_t, context_t, action, noise_std, sphere, key, counter)
+    if len(out) == 5:
+        return tuple(out)
+    if out:
+        i = int(out[0])
+        raise ValueError(f"action {int(action.reshape(-1)[i])} at instance {i} (flat index into the batch) is not an "
+                         f"arm index in [0, {theta_t.shape[0]})")
     return None

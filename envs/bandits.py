@@ -71,6 +71,11 @@ class _BanditBase(EnvBase):
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(_seed_from_global() if seed is None else int(seed))
 
+    def _new_stream(self) -> list[int]:
+        """The fused kernels' ``[key, counter]``: the key drawn from the generator, the counter at 0."""
+        self._stream = [int(torch.randint(-(2**63), 2**63 - 1, (), generator=self._gen(), device=self.device)), 0]
+        return self._stream
+
     def _gen(self) -> torch.Generator:
         if self.rng.device != self.device:  # moved with .to(): continue the stream on the new device
             self._set_seed(int(torch.empty((), dtype=torch.int64).random_(generator=self.rng).item()))
@@ -211,10 +216,7 @@ class BanditEnv(_BanditBase):
         return self._optimal[1]
 
     def _pull_fused(self, means: Tensor, action: Tensor) -> tuple[Tensor, Tensor] | None:
-        stream = self._stream
-        if stream is None:
-            key = int(torch.randint(-(2**63), 2**63 - 1, (), generator=self._gen(), device=self.device))
-            self._stream = stream = [key, 0]
+        stream = self._stream or self._new_stream()
         pulled = bandit_kernels.bernoulli_pull(means, action, stream[0], stream[1])
         if pulled is not None:
             stream[1] += pulled[0].numel()
@@ -230,12 +232,15 @@ class ContextualBanditEnv(_BanditBase):
         context_distribution: ``"sphere"`` (``x`` uniform on the unit sphere, so ``||x|| = 1`` as in LinUCB's analysis)
             or ``"gaussian"`` (``x ~ N(0, I_d / d)``).
         seed: seeds the env's ``torch.Generator``; ``None`` draws it from torch's global RNG.
+        fused: pulls on CPU (the means of every arm, the reward, the next context) in one C++ call
+            (``bandit_kernels.contextual_pull``, built on first use), from a SplitMix64 stream keyed by a number drawn
+            from the generator: the same law as the tensor path, another stream.
 
     The context lives in the env (``context``), is written as ``"observation"`` and is redrawn after every pull.
     """
 
     def __init__(self, theta: Tensor, *, noise_std: float = 0.1, context_distribution: str = "sphere",
-                 seed: int | None = None, device=None):
+                 seed: int | None = None, device=None, fused: bool = False):
         theta = torch.as_tensor(theta)
         theta = theta.to(device=device, dtype=theta.dtype if theta.is_floating_point() else torch.get_default_dtype())
         if theta.ndim < 2 or theta.shape[-2] < 2:
@@ -250,6 +255,10 @@ class ContextualBanditEnv(_BanditBase):
         self.register_buffer("theta", theta)
         self.register_buffer("_context", None)  # a buffer, so that .to(device) moves it
         self._new_context()
+        self.fused = bool(fused)
+        self._theta_t = self._context_t = None  # the fused kernel's arm-major copies (see _pull_fused)
+        if self.fused:
+            bandit_kernels.load()
 
     @classmethod
     def random(cls, num_arms: int, dim: int, batch_size: Sequence[int] = (), *, seed: int | None = None,
@@ -273,6 +282,28 @@ class ContextualBanditEnv(_BanditBase):
         x = x / x.norm(dim=-1, keepdim=True) if self.context_distribution == "sphere" else x / theta.shape[-1]**0.5
         self._buffers["_context"] = x
 
+    def _pull_fused(self, action: Tensor) -> tuple[Tensor, Tensor, Tensor] | None:
+        """``bandit_kernels.contextual_pull`` on arm-major copies of theta (kept while theta is unchanged) and of the
+        context (the kernel returns the next one's with it)."""
+        theta, x = self._buffers["theta"], self._buffers["_context"]
+        key = (theta._version, theta.data_ptr(), theta.shape)
+        if self._theta_t is None or self._theta_t[0] != key:
+            n = x.numel() // x.shape[-1]
+            self.__dict__["_theta_t"] = (key, theta.reshape(n, *theta.shape[-2:]).permute(1, 2, 0).contiguous())
+        if self._context_t is None or self._context_t[0] is not x or self._context_t[1] != x._version:
+            self.__dict__["_context_t"] = (x, x._version, x.reshape(-1, x.shape[-1]).t().contiguous())
+        stream = self._stream or self._new_stream()
+        pulled = bandit_kernels.contextual_pull(self._theta_t[1], self._context_t[2], action.reshape(-1),
+                                                self.noise_std, self.context_distribution == "sphere", *stream)
+        if pulled is None:
+            return None
+        reward, chosen, optimal, nxt, nxt_t = pulled
+        stream[1] += (nxt.numel() + reward.numel() + 1) // 2  # the normal pairs used
+        nxt = nxt.view(x.shape)
+        self._buffers["_context"] = nxt
+        self.__dict__["_context_t"] = (nxt, nxt._version, nxt_t)  # not Module.__setattr__ in the hot loop
+        return reward.view(self._shape), chosen.view(self._shape), optimal.view(self._shape)
+
     def expected_rewards(self, context: Tensor | None = None) -> Tensor:
         """``mu_a = x^T theta_a`` for every arm, ``[*B, K]`` (at the current context unless one is given)."""
         x = self._buffers["_context"] if context is None else context
@@ -281,6 +312,10 @@ class ContextualBanditEnv(_BanditBase):
     def pull(self, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Pull ``action [*B]`` at the current context; returns ``(reward, chosen_mean, optimal_mean)`` ``[*B]`` and
         draws the next context."""
+        if self.fused and action.shape == self._shape:
+            pulled = self._pull_fused(action)
+            if pulled is not None:
+                return pulled
         a = self._check_action(action).unsqueeze(-1)
         mu = self.expected_rewards()
         chosen = mu.gather(-1, a).squeeze(-1)
