@@ -191,6 +191,8 @@ def report_saved(args) -> str:
     """The report of runs saved with ``--runs-file``: per task, the seeds that have a run of every saved
     configuration (a seed missing one is left out, and named)."""
     runs = [json.loads(line) for path in args.report_from for line in open(path) if line.strip()]
+    if args.labels:
+        runs = [r for r in runs if any(s in r["label"] for s in args.labels)]
     if args.frames:
         runs = [r for r in runs if r["frames"] == args.frames]
     tasks = [t for t in args.tasks if any(r["task"] == t for r in runs)]
@@ -242,6 +244,8 @@ def main(argv=None) -> str:
     parser.add_argument("--report-from", nargs="+", default=None, metavar="FILE",
                         help="run nothing: report the runs saved by --runs-file in these files (the seeds that "
                              "have every configuration of the task)")
+    parser.add_argument("--labels", nargs="+", default=None, metavar="SUBSTRING",
+                        help="with --report-from: only the configurations whose label contains one of these")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
