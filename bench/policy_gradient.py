@@ -61,6 +61,8 @@ CONFIGS = [
     ("rlblocks TRPOLoss", "ours", "trpo", "ours", []),
     ("rlblocks TRPOLoss, --compile true", "ours", "trpo", "ours", ["--compile", "true"]),
     ("rlblocks TRPOLoss, --damped-step-size true", "ours", "trpo", "ours", ["--damped-step-size", "true"]),
+    ("rlblocks TRPOLoss, sb3-contrib's step size and KL", "ours", "trpo", "ours",
+     ["--damped-step-size", "true", "--kl-direction", "new_old"]),
     ("sb3-contrib TRPO", "sb3", "trpo", 1, []),
     ("sb3-contrib TRPO", "sb3", "trpo", "ours", []),
 ]

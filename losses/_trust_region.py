@@ -15,7 +15,8 @@ from .natural_gradient import ParameterSnapshot, natural_gradient_direction
 
 
 class _NaturalGradientProblem:
-    """One batch's closures: the surrogate ``L(theta)``, the mean ``KL(pi_old || pi_theta)`` and the parameters."""
+    """One batch's closures: the surrogate ``L(theta)``, the mean ``KL(pi_old || pi_theta)`` (or, with the loss's
+    ``kl_direction="new_old"``, ``KL(pi_theta || pi_old)``) and the parameters."""
 
     def __init__(self, loss: PolicyGradientLossBase, td: TensorDictBase, kl_samples: int) -> None:
         self.loss, self.td, self.kl_samples = loss, td, kl_samples
@@ -41,6 +42,14 @@ class _NaturalGradientProblem:
 
     def mean_kl(self) -> torch.Tensor:
         new = self.loss._dist(self.td)
+        if getattr(self.loss, "kl_direction", "old_new") == "new_old":  # KL(pi_theta || pi_old): closed form only
+            try:
+                kl = kl_divergence(new, self.old_dist, method="analytic")
+            except NotImplementedError as err:
+                raise ValueError("kl_direction='new_old' needs a closed-form KL for this policy's distribution; "
+                                 "use kl_direction='old_new'") from err
+            kl = sum_to_batch(kl, self.td.batch_size, "KL").unsqueeze(-1)
+            return self.loss._reduce_loss(kl, self.td, reduction="mean")
         if self._samples is None:
             try:
                 kl = kl_divergence(self.old_dist, new, method="analytic")

@@ -42,6 +42,10 @@ class TRPOLoss(PolicyGradientLossBase):
         damped_step_size: size the full step with the damped curvature, ``sqrt(2 delta / s^T (F + damping I) s)``,
             as Schulman's reference code and sb3-contrib do (a shorter step wherever the damping is not negligible
             against ``F``); default False: the paper's ``s^T F s``.
+        kl_direction: the KL of the trust region: ``"old_new"``, ``KL(pi_old || pi_theta)`` (the paper's, and OpenAI
+            baselines'), or ``"new_old"``, ``KL(pi_theta || pi_old)`` (sb3-contrib's; closed-form KLs only). Both have
+            the Fisher as their Hessian at ``theta_old``, so the direction is the same; the line search's check and
+            the reported ``kl`` differ (for a Gaussian whose std shrinks, ``KL(old || new)`` is the larger).
     """
 
     __doc__ += _DOC_COMMON
@@ -62,12 +66,16 @@ class TRPOLoss(PolicyGradientLossBase):
         normalize_advantage: bool = False,
         kl_samples: int = 16,
         damped_step_size: bool = False,
+        kl_direction: str = "old_new",
         functional: bool = True,
         reduction: str = "mean",
     ) -> None:
         _validate("delta", delta, damping, cg_iters, cg_residual_tol, kl_samples)
         if not 0.0 < backtrack_ratio < 1.0:
             raise ValueError(f"backtrack_ratio must lie in (0, 1) (default 0.8); got {backtrack_ratio}")
+        if kl_direction not in ("old_new", "new_old"):
+            raise ValueError(f"kl_direction must be 'old_new' (KL(pi_old || pi_theta), the paper's) or 'new_old'; got "
+                             f"{kl_direction!r}")
         if int(max_backtracks) != max_backtracks or max_backtracks < 0:
             raise ValueError(f"max_backtracks must be an integer >= 0 (default 10); got {max_backtracks}")
         super().__init__(
@@ -84,6 +92,7 @@ class TRPOLoss(PolicyGradientLossBase):
         self.backtrack_ratio, self.max_backtracks = float(backtrack_ratio), int(max_backtracks)
         self.kl_samples = int(kl_samples)
         self.damped_step_size = bool(damped_step_size)
+        self.kl_direction = kl_direction
 
     @property
     def out_keys(self):

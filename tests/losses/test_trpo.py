@@ -111,6 +111,31 @@ def test_trpo_damped_step_size_scales_the_full_step_by_the_damped_curvature(buil
     assert ratio < 0.99  # the damping mattered on this problem
 
 
+def test_trpo_kl_direction_checks_and_reports_the_chosen_kl(builders):
+    """The reported kl is KL(old || new) or KL(new || old), recomputed here with torch.distributions on the actor's
+    distributions before and after the step, and it is within the trust region."""
+    actor = builders["actor"]("normal")
+    td = builders["batch"](actor, n=256)
+    gaps = []
+    for direction in ("old_new", "new_old"):
+        clone = copy.deepcopy(actor)
+        with torch.no_grad():
+            old = clone.get_dist(td)
+        loss = TRPOLoss(clone, delta=0.02, kl_direction=direction)
+        info = loss.step(td)
+        assert bool(info["accepted"])
+        with torch.no_grad():
+            new = clone.get_dist(td)
+            forward, reverse = D.kl_divergence(old, new).mean(), D.kl_divergence(new, old).mean()
+        want = forward if direction == "old_new" else reverse
+        torch.testing.assert_close(info["kl"].to(want.dtype), want, rtol=1e-4, atol=1e-7)
+        assert want <= 0.02 + 1e-6
+        gaps.append(abs(forward - reverse) / want)
+    assert min(gaps) > 1e-3  # the two KLs differ on this problem: the check above tells the directions apart
+    with pytest.raises(ValueError, match="kl_direction"):
+        TRPOLoss(actor, kl_direction="forward")
+
+
 def test_trpo_restores_the_actor_bit_for_bit_when_no_candidate_meets_the_constraint():
     module, actor, td = _scale_problem()
     state = _state(actor)
