@@ -15,7 +15,22 @@ import shutil
 
 import torch
 
-__all__ = ["build", "native_available"]
+__all__ = ["SPLITMIX64", "build", "native_available"]
+
+# The C++ head of the kernels that draw random numbers: the headers and SplitMix64's finaliser (Steele, Lea & Flood
+# 2014, "Fast splittable pseudorandom number generators"); the j-th word of a stream is mix64(key + j * 0x9E37...).
+SPLITMIX64 = r"""
+#include <torch/extension.h>
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+static inline uint64_t mix64(uint64_t z) {
+  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ULL;
+  z = (z ^ (z >> 27)) * 0x94D049BB133111EBULL;
+  return z ^ (z >> 31);
+}
+"""
 
 _built: dict[str, object] = {}
 

@@ -18,21 +18,11 @@ from __future__ import annotations
 
 from torch import Tensor
 
-from .._native import build
+from .._native import SPLITMIX64, build
 
 __all__ = ["bernoulli_pull", "contextual_pull", "load"]
 
-_SOURCE = r"""
-#include <torch/extension.h>
-#include <cmath>
-#include <cstdint>
-#include <vector>
-
-static inline uint64_t mix64(uint64_t z) {
-  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ULL;
-  z = (z ^ (z >> 27)) * 0x94D049BB133111EBULL;
-  return z ^ (z >> 31);
-}
+_SOURCE = SPLITMIX64 + r"""
 
 template <typename T>
 static void pull_rows(const T* m, const int64_t* a, T* r, T* c, int64_t rows, int64_t k, uint64_t base) {

@@ -21,21 +21,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .._native import build, native_available
+from .._native import SPLITMIX64, build, native_available
 
 __all__ = ["beta_argmax", "fused_kernel_available", "thompson_argmax"]
 
-_SOURCE = r"""
-#include <torch/extension.h>
-#include <cmath>
-#include <cstdint>
-#include <vector>
-
-static inline uint64_t mix64(uint64_t z) {
-  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ULL;
-  z = (z ^ (z >> 27)) * 0x94D049BB133111EBULL;
-  return z ^ (z >> 31);
-}
+_SOURCE = SPLITMIX64 + r"""
 
 static const uint64_t GOLDEN = 0x9E3779B97F4A7C15ULL;
 static const float SCALE = 5.9604644775390625e-08f;  // 2^-24

@@ -8,6 +8,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from rlblocks._native import native_available
 from rlblocks.modules.bandits import UCB1, EpsilonGreedy
 from rlblocks.modules.linucb import LinUCB, sherman_morrison
 from rlblocks.modules.thompson import ThompsonSampling, sample_beta, sample_gamma
@@ -347,13 +348,16 @@ def test_stochastic_agents_batch_of_one_equals_unbatched(make):
         none.observe(a0, table[t, 0, a0])
 
 
+@pytest.mark.parametrize("fused", [False, True])
 @pytest.mark.parametrize("c", [1.0, 0.5])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_ucb1_matches_mabwiser(c, seed):
+def test_ucb1_matches_mabwiser(c, seed, fused):
     mab_mod = pytest.importorskip("mabwiser.mab")
+    if fused and not native_available():
+        pytest.skip("fused=True needs Linux, a C++ compiler and ninja")
     k, steps = 6, 400
     table = _reward_stream(steps, 1, k, seed)[:, 0].numpy()  # [T, K]
-    agent = UCB1(k, c=c, ties="first", dtype=torch.float64)  # lowest index on ties, as mabwiser's argmax
+    agent = UCB1(k, c=c, ties="first", dtype=torch.float64, fused=fused)  # lowest index on ties, as mabwiser
     ours = []
     for t in range(k):  # each arm once (mabwiser must be fitted before it predicts)
         a = agent.select().item()

@@ -1,9 +1,9 @@
-"""The fused count kernels (``fused=True``): the same update as the tensor path, UCB1's same arms (and mabwiser's),
+"""The fused count kernels (``fused=True``): the same update as the tensor path, UCB1's same arms (mabwiser's:
+``test_bandits.test_ucb1_matches_mabwiser``),
 the index table rebuilt whenever the buffers change by other means, and errors that write nothing."""
 
 import copy
 
-import numpy as np
 import pytest
 import torch
 
@@ -103,23 +103,3 @@ def test_ucb1_index_is_rebuilt_after_other_changes():
     for agent in (fused, plain):
         agent.counts[:, 2] += 50  # in place, by hand
     agree()
-
-
-@pytest.mark.parametrize("seed", [0, 1])
-def test_fused_ucb1_matches_mabwiser(seed):
-    mab_mod = pytest.importorskip("mabwiser.mab")
-    k, steps = 6, 400
-    rng = np.random.default_rng(seed)
-    table = (rng.random((steps, k)) < np.linspace(0.2, 0.7, k)).astype(float)
-    agent = UCB1(k, dtype=torch.float64, fused=True)
-    for t in range(k):
-        a = agent.select().item()
-        assert a == t
-        agent.observe(torch.tensor(a), torch.tensor(table[t, a]))
-    mab = mab_mod.MAB(list(range(k)), mab_mod.LearningPolicy.UCB1(alpha=1.0), seed=seed)
-    mab.fit(np.arange(k), table[np.arange(k), np.arange(k)])
-    for t in range(k, steps):
-        a, theirs = agent.select().item(), mab.predict()
-        assert a == theirs, f"step {t}: ours {a}, mabwiser {theirs}"
-        agent.observe(torch.tensor(a), torch.tensor(table[t, a]))
-        mab.partial_fit([a], [table[t, a]])
