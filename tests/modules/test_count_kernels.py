@@ -1,6 +1,6 @@
-"""The fused count kernels (``fused=True``): the same update as the tensor path, UCB1's same arms (mabwiser's:
-``test_bandits.test_ucb1_matches_mabwiser``),
-the index table rebuilt whenever the buffers change by other means, and errors that write nothing."""
+"""The fused count kernels (``fused=True``): the same update as the tensor path, UCB1's same arms (mabwiser's are in
+``test_bandits.test_ucb1_matches_mabwiser``), the index table rebuilt whenever the buffers change by other means, and
+errors that write nothing."""
 
 import copy
 
