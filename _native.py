@@ -51,12 +51,16 @@ def _cpu_signature() -> str:
     return cpu
 
 
+def _extension_name(name: str, source: str, flags, ldflags) -> str:
+    key = hashlib.sha1("\0".join([source, *flags, *ldflags, torch.__version__, _cpu_signature()]).encode())
+    return f"{name}_{key.hexdigest()[:12]}"
+
+
 def build(name: str, source: str, functions: list[str], flags: list[str], ldflags: list[str] = (), *,
           what: str, fallback: str):
     """The compiled extension ``name`` (built or loaded once per process). ``what`` names the feature that needs
     it and ``fallback`` what to use instead, for the error raised when the kernels cannot be built here."""
-    key = hashlib.sha1("\0".join([source, *flags, *ldflags, torch.__version__, _cpu_signature()]).encode())
-    full = f"{name}_{key.hexdigest()[:12]}"
+    full = _extension_name(name, source, flags, ldflags)
     if full not in _built:
         if not native_available():
             raise RuntimeError(f"{what} builds a C++ kernel on first use and needs Linux, a C++ compiler and ninja "
