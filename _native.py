@@ -15,7 +15,7 @@ import shutil
 
 import torch
 
-__all__ = ["SPLITMIX64", "build", "native_available"]
+__all__ = ["SPLITMIX64", "build", "native_available", "random_keys"]
 
 # The C++ head of the kernels that draw random numbers: the headers and SplitMix64's finaliser (Steele, Lea & Flood
 # 2014, "Fast splittable pseudorandom number generators"); the j-th word of a stream is mix64(key + j * 0x9E37...).
@@ -33,6 +33,11 @@ static inline uint64_t mix64(uint64_t z) {
 """
 
 _built: dict[str, object] = {}
+
+
+def random_keys(n: int, generator: torch.Generator | None = None, device=None) -> list[int]:
+    """``n`` uniform 64-bit keys (as signed ints, for the kernels' ``int64_t`` arguments) from ``generator``."""
+    return torch.randint(-(2**63), 2**63 - 1, (n,), dtype=torch.int64, generator=generator, device=device).tolist()
 
 
 def native_available() -> bool:

@@ -9,6 +9,15 @@ from torch import Tensor
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from .._native import random_keys
+from . import bandit_kernels
+
+
+def _as_float(x, device) -> Tensor:
+    """``x`` as a tensor on ``device``, floating (the default dtype unless it already is floating)."""
+    x = torch.as_tensor(x)
+    return x.to(device=device, dtype=x.dtype if x.is_floating_point() else torch.get_default_dtype())
+
 
 def _seed_from_global() -> int:
     return int(torch.empty((), dtype=torch.int64).random_().item())
@@ -44,9 +53,15 @@ class _BanditBase(EnvBase):
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(_seed_from_global() if seed is None else int(seed))
 
+    def _init_fused(self, fused: bool) -> None:
+        """``fused=True``: build (or load) the C++ pulls now, so that a missing compiler is said at construction."""
+        self.fused = bool(fused)
+        if self.fused:
+            bandit_kernels.load()
+
     def _new_stream(self) -> list[int]:
         """The fused kernels' ``[key, counter]``: the key drawn from the generator, the counter at 0."""
-        self._stream = [int(torch.randint(-(2**63), 2**63 - 1, (), generator=self._gen(), device=self.device)), 0]
+        self._stream = [random_keys(1, self._gen(), self.device)[0], 0]
         return self._stream
 
     def _gen(self) -> torch.Generator:

@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from . import bandit_kernels
-from ._bandit_base import _BanditBase, _seed_from_global
+from ._bandit_base import _as_float, _BanditBase, _seed_from_global
 from .contextual_bandit import ContextualBanditEnv
 
 __all__ = ["BanditEnv", "ContextualBanditEnv"]
@@ -53,8 +53,7 @@ class BanditEnv(_BanditBase):
 
     def __init__(self, means: Tensor | Sequence, *, distribution: str = "bernoulli", noise_std: float = 1.0,
                  common_random_numbers: bool = False, seed: int | None = None, device=None, fused: bool = False):
-        means = torch.as_tensor(means)
-        means = means.to(device=device, dtype=means.dtype if means.is_floating_point() else torch.get_default_dtype())
+        means = _as_float(means, device)
         if means.ndim < 1 or means.shape[-1] < 2:
             raise ValueError(f"means must be [*B, K] with K >= 2 arms; got shape {tuple(means.shape)}")
         if distribution not in ("bernoulli", "gaussian"):
@@ -68,12 +67,10 @@ class BanditEnv(_BanditBase):
             bool(common_random_numbers)
         self.register_buffer("means", means)
         self._optimal = None
-        self.fused = bool(fused)
-        if self.fused:
-            if distribution != "bernoulli" or common_random_numbers:
-                raise ValueError("fused=True pulls Bernoulli arms without common random numbers; build this env "
-                                 "with fused=False")
-            bandit_kernels.load()
+        if fused and (distribution != "bernoulli" or common_random_numbers):
+            raise ValueError("fused=True pulls Bernoulli arms without common random numbers; build this env with "
+                             "fused=False")
+        self._init_fused(fused)
 
     @classmethod
     def with_gap(cls, num_arms: int, gap: float, batch_size: Sequence[int] = (), *, best_mean: float = 0.5,

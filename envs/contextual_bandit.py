@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from . import bandit_kernels
-from ._bandit_base import _BanditBase, _seed_from_global
+from ._bandit_base import _as_float, _BanditBase, _seed_from_global
 
 __all__ = ["ContextualBanditEnv"]
 
@@ -32,8 +32,7 @@ class ContextualBanditEnv(_BanditBase):
 
     def __init__(self, theta: Tensor, *, noise_std: float = 0.1, context_distribution: str = "sphere",
                  seed: int | None = None, device=None, fused: bool = False):
-        theta = torch.as_tensor(theta)
-        theta = theta.to(device=device, dtype=theta.dtype if theta.is_floating_point() else torch.get_default_dtype())
+        theta = _as_float(theta, device)
         if theta.ndim < 2 or theta.shape[-2] < 2:
             raise ValueError(f"theta must be [*B, K, d] with K >= 2 arms; got shape {tuple(theta.shape)}")
         if context_distribution not in ("sphere", "gaussian"):
@@ -46,10 +45,8 @@ class ContextualBanditEnv(_BanditBase):
         self.register_buffer("theta", theta)
         self.register_buffer("_context", None)  # a buffer, so that .to(device) moves it
         self._new_context()
-        self.fused = bool(fused)
         self._theta_t = self._context_t = None  # the fused kernel's arm-major copies (see _pull_fused)
-        if self.fused:
-            bandit_kernels.load()
+        self._init_fused(fused)
 
     @classmethod
     def random(cls, num_arms: int, dim: int, batch_size: Sequence[int] = (), *, seed: int | None = None,

@@ -59,6 +59,7 @@ class BanditAgent(TensorDictModuleBase):
     uses_context = False
     default_ties = "first"
     reward_bounds: tuple[float, float] | None = None  # rewards outside raise in observe (None: any finite reward)
+    _bounds_hint = ""  # appended to the error on a reward outside reward_bounds
     _index = None  # UCB1's count_kernels.UCBIndex with fused=True
 
     def __init__(self, num_arms: int, batch_size: Sequence[int] = (), *, ties: str | None = None,
@@ -171,8 +172,6 @@ class BanditAgent(TensorDictModuleBase):
             if lo < self.reward_bounds[0] or hi > self.reward_bounds[1]:
                 raise ValueError(f"{type(self).__name__} needs rewards in {list(self.reward_bounds)}; got [{lo}, {hi}]"
                                  f"{self._bounds_hint}")
-
-    _bounds_hint = ""
 
     def _observe_fused(self, action: Tensor, reward: Tensor) -> bool:
         """One step ``[*B]`` through ``count_kernels.observe_counts``; False (nothing done) where it does not apply."""

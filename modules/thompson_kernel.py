@@ -21,9 +21,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .._native import SPLITMIX64, build, native_available
+from .._native import SPLITMIX64, build, random_keys
 
-__all__ = ["beta_argmax", "fused_kernel_available", "thompson_argmax"]
+__all__ = ["beta_argmax", "thompson_argmax"]
 
 _SOURCE = SPLITMIX64 + r"""
 
@@ -122,11 +122,6 @@ _FLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp-simd"]
 _module = None
 
 
-def fused_kernel_available() -> bool:
-    """Whether the kernel can be built here: Linux with a C++ compiler and ninja on the PATH."""
-    return native_available()
-
-
 def _load():
     global _module
     if _module is None:
@@ -170,10 +165,7 @@ def _rows(x: Tensor, k: int) -> Tensor:
     return x.detach().to(torch.float32).reshape(-1, k).contiguous()
 
 
-_SEED_RANGE = (-(2**63), 2**63 - 1)
-
-
 def _call(a: Tensor, b: Tensor, prior_a: float, prior_b: float, counts: bool, generator, lead):
-    s1, s2 = torch.randint(*_SEED_RANGE, (2,), dtype=torch.int64, generator=generator).tolist()
+    s1, s2 = random_keys(2, generator)
     x, action = (_module or _load()).beta_argmax(a, b, prior_a, prior_b, counts, s1, s2)
     return x.view(*lead, a.shape[-1]), action.view(lead)

@@ -4,10 +4,11 @@ samples, seeded replay, the same regret law as the tensor sampler, and clear err
 import pytest
 import torch
 
+from rlblocks._native import native_available
 from rlblocks.modules.thompson import ThompsonSampling
-from rlblocks.modules.thompson_kernel import beta_argmax, fused_kernel_available, thompson_argmax
+from rlblocks.modules.thompson_kernel import beta_argmax, thompson_argmax
 
-pytestmark = pytest.mark.skipif(not fused_kernel_available(), reason="needs Linux, a C++ compiler and ninja")
+pytestmark = pytest.mark.skipif(not native_available(), reason="needs Linux, a C++ compiler and ninja")
 
 # (a, b): the uniform corner (beta = 1), min(a, b) = 1 on either side (lowest acceptance), moderate, a posterior
 # after ~10^3 and ~10^6 pulls.
