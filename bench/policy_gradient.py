@@ -42,9 +42,13 @@ import sys
 import time
 
 HEADING = "## Policy optimization (issue 3)"
+
+
 def markers(block: str = "output") -> tuple[str, str]:
     """The RESULTS.md markers of a block of this bench ("output": the main table)."""
     return f"<!-- bench/policy_gradient.py {block}: begin -->", f"<!-- bench/policy_gradient.py {block}: end -->"
+
+
 TASKS = {
     "pendulum": {"env": "Pendulum-v1", "frames": 100_000, "batch": 1024, "gamma": 0.9,
                  "lr": {"ppo": 1e-3, "trpo": 1e-3}},

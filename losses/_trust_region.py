@@ -48,18 +48,20 @@ class _NaturalGradientProblem:
             except NotImplementedError as err:
                 raise ValueError("kl_direction='new_old' needs a closed-form KL for this policy's distribution; "
                                  "use kl_direction='old_new'") from err
-            kl = sum_to_batch(kl, self.td.batch_size, "KL").unsqueeze(-1)
-            return self.loss._reduce_loss(kl, self.td, reduction="mean")
+        else:
+            kl = self._old_new_kl(new)
+        kl = sum_to_batch(kl, self.td.batch_size, "KL").unsqueeze(-1)
+        return self.loss._reduce_loss(kl, self.td, reduction="mean")
+
+    def _old_new_kl(self, new) -> torch.Tensor:
+        """``KL(pi_old || new)``: closed form when there is one, else a Monte Carlo estimate on samples drawn once."""
         if self._samples is None:
             try:
-                kl = kl_divergence(self.old_dist, new, method="analytic")
+                return kl_divergence(self.old_dist, new, method="analytic")
             except NotImplementedError:  # sample once, so that the KL is a deterministic function of theta
                 with torch.no_grad():
                     self._samples = self.old_dist.sample((self.kl_samples,))
-        if self._samples is not None:
-            kl = kl_divergence(self.old_dist, new, method="sample", samples=self._samples)
-        kl = sum_to_batch(kl, self.td.batch_size, "KL").unsqueeze(-1)
-        return self.loss._reduce_loss(kl, self.td, reduction="mean")
+        return kl_divergence(self.old_dist, new, method="sample", samples=self._samples)
 
     def direction(self):
         loss = self.loss
