@@ -65,9 +65,6 @@ class BanditAgent(TensorDictModuleBase):
     def __init__(self, num_arms: int, batch_size: Sequence[int] = (), *, ties: str | None = None,
                  seed: int | None = None, device=None, dtype: torch.dtype | None = None, fused: bool = False):
         super().__init__()
-        self.fused = bool(fused)
-        if self.fused:  # build (or load) the C++ kernels now, so that a missing compiler is said at construction
-            count_kernels.load()
         if not isinstance(num_arms, int) or num_arms < 2:
             raise ValueError(f"num_arms must be an int >= 2; got {num_arms!r}")
         self.ties = self.default_ties if ties is None else ties
@@ -85,6 +82,9 @@ class BanditAgent(TensorDictModuleBase):
         self._keys = _AcceptedKeys()
         self._sync_keys()
         self.set_seed(seed)
+        self.fused = bool(fused)
+        if self.fused:  # build (or load) the C++ kernels now, so that a missing compiler is said at construction
+            count_kernels.load()
 
     # --- keys, seeding, ties ----------------------------------------------------------------------------------
     def set_keys(self, **kwargs: NestedKey) -> BanditAgent:
