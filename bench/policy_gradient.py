@@ -67,6 +67,8 @@ CONFIGS = [
     ("rlblocks TRPOLoss, --damped-step-size true", "ours", "trpo", "ours", ["--damped-step-size", "true"]),
     ("rlblocks TRPOLoss, sb3-contrib's step size and KL", "ours", "trpo", "ours",
      ["--damped-step-size", "true", "--kl-direction", "new_old"]),
+    ("rlblocks TRPOLoss, sb3-contrib's KL (mean over action dims), step size and direction", "ours", "trpo", "ours",
+     ["--damped-step-size", "true", "--kl-direction", "new_old", "--kl-action-reduction", "mean"]),
     ("sb3-contrib TRPO", "sb3", "trpo", 1, []),
     ("sb3-contrib TRPO", "sb3", "trpo", "ours", []),
 ]

@@ -5,6 +5,8 @@ See :mod:`rlblocks.losses.trpo` (Schulman et al. 2015) and :mod:`rlblocks.losses
 
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 
@@ -16,7 +18,8 @@ from .natural_gradient import ParameterSnapshot, natural_gradient_direction
 
 class _NaturalGradientProblem:
     """One batch's closures: the surrogate ``L(theta)``, the mean ``KL(pi_old || pi_theta)`` (or, with the loss's
-    ``kl_direction="new_old"``, ``KL(pi_theta || pi_old)``) and the parameters."""
+    ``kl_direction="new_old"``, ``KL(pi_theta || pi_old)``; with ``kl_action_reduction="mean"``, divided by the
+    number of action dimensions) and the parameters."""
 
     def __init__(self, loss: PolicyGradientLossBase, td: TensorDictBase, kl_samples: int) -> None:
         self.loss, self.td, self.kl_samples = loss, td, kl_samples
@@ -50,7 +53,10 @@ class _NaturalGradientProblem:
                                  "use kl_direction='old_new'") from err
         else:
             kl = self._old_new_kl(new)
+        dims = math.prod(new.event_shape) * kl.numel() // max(self.td.numel(), 1)  # action dims per sample
         kl = sum_to_batch(kl, self.td.batch_size, "KL").unsqueeze(-1)
+        if getattr(self.loss, "kl_action_reduction", "sum") == "mean":  # sb3-contrib's: the per-dimension average
+            kl = kl / dims
         return self.loss._reduce_loss(kl, self.td, reduction="mean")
 
     def _old_new_kl(self, new) -> torch.Tensor:

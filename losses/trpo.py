@@ -46,6 +46,11 @@ class TRPOLoss(PolicyGradientLossBase):
             baselines'), or ``"new_old"``, ``KL(pi_theta || pi_old)`` (sb3-contrib's; closed-form KLs only). Both have
             the Fisher as their Hessian at ``theta_old``, so the direction is the same; the line search's check and
             the reported ``kl`` differ (for a Gaussian whose std shrinks, ``KL(old || new)`` is the larger).
+        kl_action_reduction: ``"sum"`` (default): the KL of the joint action distribution, the paper's (a
+            factorised policy's per-dimension KLs add up); ``"mean"``: their average over the action dimensions, what
+            sb3-contrib's TRPO constrains (its Gaussian is a per-dimension ``Normal``), so that its trust region is
+            ``d`` times wider in the joint KL for ``d`` action dimensions and its damping acts on ``F / d``. With
+            ``"mean"``, ``kl_direction="new_old"`` and ``damped_step_size=True`` the step is sb3-contrib's.
     """
 
     __doc__ += _DOC_COMMON
@@ -67,6 +72,7 @@ class TRPOLoss(PolicyGradientLossBase):
         kl_samples: int = 16,
         damped_step_size: bool = False,
         kl_direction: str = "old_new",
+        kl_action_reduction: str = "sum",
         functional: bool = True,
         reduction: str = "mean",
     ) -> None:
@@ -76,6 +82,9 @@ class TRPOLoss(PolicyGradientLossBase):
         if kl_direction not in ("old_new", "new_old"):
             raise ValueError(f"kl_direction must be 'old_new' (KL(pi_old || pi_theta), the paper's) or 'new_old'; got "
                              f"{kl_direction!r}")
+        if kl_action_reduction not in ("sum", "mean"):
+            raise ValueError(f"kl_action_reduction must be 'sum' (the joint policy's KL, the paper's) or 'mean' (the "
+                             f"average over action dimensions, sb3-contrib's); got {kl_action_reduction!r}")
         if int(max_backtracks) != max_backtracks or max_backtracks < 0:
             raise ValueError(f"max_backtracks must be an integer >= 0 (default 10); got {max_backtracks}")
         super().__init__(
@@ -92,7 +101,7 @@ class TRPOLoss(PolicyGradientLossBase):
         self.backtrack_ratio, self.max_backtracks = float(backtrack_ratio), int(max_backtracks)
         self.kl_samples = int(kl_samples)
         self.damped_step_size = bool(damped_step_size)
-        self.kl_direction = kl_direction
+        self.kl_direction, self.kl_action_reduction = kl_direction, kl_action_reduction
 
     @property
     def out_keys(self):

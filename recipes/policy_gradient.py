@@ -64,6 +64,8 @@ class Config:
         "help": "TRPO: size the step with s^T (F + damping I) s, as sb3-contrib and Schulman's code do"})
     kl_direction: str = field(default="old_new", metadata={
         "help": "TRPO: the trust region's KL, old_new = KL(pi_old || pi) (the paper's) or new_old (sb3-contrib's)"})
+    kl_action_reduction: str = field(default="sum", metadata={
+        "help": "TRPO: the KL over action dims, sum (the joint policy's, the paper's) or mean (sb3-contrib's)"})
     hidden: int = field(default=64, metadata={"help": "width of the two hidden layers (actor and critic)"})
     ortho_init: bool = field(default=True, metadata={"help": "orthogonal init, gain sqrt(2); heads 0.01 / 1 (SB3)"})
     policy: str = field(default="normal", metadata={"help": f"continuous-action policy, one of {POLICIES}"})
@@ -150,7 +152,7 @@ def make_loss(cfg: Config, actor, critic):
         loss = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff, **common)
     elif cfg.loss == "trpo":
         loss = TRPOLoss(actor, critic, delta=cfg.delta, cg_iters=cfg.cg_iters, damped_step_size=cfg.damped_step_size,
-                        kl_direction=cfg.kl_direction, **common)
+                        kl_direction=cfg.kl_direction, kl_action_reduction=cfg.kl_action_reduction, **common)
     elif cfg.loss == "npg":
         loss = NPGLoss(actor, critic, step_size=cfg.delta, cg_iters=cfg.cg_iters, **common)
     else:

@@ -136,6 +136,34 @@ def test_trpo_kl_direction_checks_and_reports_the_chosen_kl(builders):
         TRPOLoss(actor, kl_direction="forward")
 
 
+def test_trpo_kl_action_reduction_mean_constrains_the_per_dimension_average(builders):
+    """With "mean" the reported kl is the per-dimension KL of torch's (non-Independent) Normals averaged over batch
+    and action dimensions, recomputed here; it is within delta while the joint KL (up to d = 2 times it) is not. It is
+    the "sum" problem with delta and damping scaled by d: the same step."""
+    actor = builders["actor"]("normal")
+    td = builders["batch"](actor, n=256)
+    steps = {}
+    for reduction, delta, damping in (("mean", 0.02, 0.1), ("sum", 0.04, 0.2)):
+        clone = copy.deepcopy(actor)
+        with torch.no_grad():
+            old = clone.get_dist(td).base_dist
+        info = TRPOLoss(clone, delta=delta, damping=damping, kl_action_reduction=reduction).step(td)
+        assert bool(info["accepted"])
+        with torch.no_grad():
+            new = clone.get_dist(td).base_dist
+        per_dim = D.kl_divergence(D.Normal(old.loc, old.scale), D.Normal(new.loc, new.scale))
+        assert per_dim.shape == (256, 2)
+        want = per_dim.mean() if reduction == "mean" else per_dim.sum(-1).mean()
+        torch.testing.assert_close(info["kl"].to(want.dtype), want, rtol=1e-4, atol=1e-7)
+        assert want <= delta + 1e-6
+        if reduction == "mean":
+            assert per_dim.sum(-1).mean() > delta  # the joint KL is outside: the trust region is wider
+        steps[reduction] = torch.cat([p.detach().reshape(-1) for p in clone.parameters()])
+    torch.testing.assert_close(steps["mean"], steps["sum"], rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="kl_action_reduction"):
+        TRPOLoss(actor, kl_action_reduction="max")
+
+
 def test_trpo_restores_the_actor_bit_for_bit_when_no_candidate_meets_the_constraint():
     module, actor, td = _scale_problem()
     state = _state(actor)

@@ -1,0 +1,131 @@
+"""A peer's number on the same input: TRPOLoss with sb3-contrib's conventions takes sb3-contrib TRPO's update.
+
+sb3-contrib constrains the KL averaged over the action dimensions (its Gaussian is a per-dimension ``Normal``), in
+the direction ``KL(pi_theta || pi_old)``, and sizes the step with the damped curvature. With
+``kl_action_reduction="mean"``, ``kl_direction="new_old"`` and ``damped_step_size=True`` our actor step must equal
+its ``train()``'s on the same rollout and the same weights; with the paper's joint KL (the default) it must not.
+"""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
+from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor
+
+from rlblocks.losses import TRPOLoss
+
+sb3_contrib = pytest.importorskip("sb3_contrib")
+
+OBS, ACT, HIDDEN = 4, 3, 16
+
+
+class _Tracking(gym.Env):
+    """Observations x ~ N(0, I); reward -||a - W x||^2; episodes of 16 steps (only here to give sb3 a rollout)."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (ACT,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t, self.w = 0, np.linspace(-0.5, 0.5, ACT * OBS).reshape(ACT, OBS)
+        self.x = self.np_random.standard_normal(OBS).astype(np.float32)
+        return self.x, {}
+
+    def step(self, action):
+        reward = -float(np.sum((action - self.w @ self.x) ** 2))
+        self.t += 1
+        self.x = self.np_random.standard_normal(OBS).astype(np.float32)
+        return self.x, reward, False, self.t >= 16, {}
+
+
+def _linears(module):
+    return [m for m in module.modules() if isinstance(m, torch.nn.Linear)]
+
+
+def _sb3_actor_params(policy):
+    layers = [*_linears(policy.mlp_extractor.policy_net), policy.action_net]
+    return torch.cat([t.detach().reshape(-1) for m in layers for t in (m.weight, m.bias)] + [policy.log_std.detach()])
+
+
+def _our_actor_from(policy):
+    body = MLP(in_features=OBS, out_features=ACT, num_cells=[HIDDEN, HIDDEN], activation_class=torch.nn.Tanh)
+    net = torch.nn.Sequential(body, AddStateIndependentNormalScale(ACT))
+    with torch.no_grad():
+        for ours, theirs in zip(_linears(body), [*_linears(policy.mlp_extractor.policy_net), policy.action_net],
+                                strict=True):
+            ours.weight.copy_(theirs.weight), ours.bias.copy_(theirs.bias)
+        net[1].state_independent_scale.copy_(policy.log_std)
+    module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
+    return ProbabilisticActor(module, in_keys=["loc", "scale"], distribution_class=IndependentNormal,
+                              return_log_prob=True)
+
+
+def _our_params(actor):
+    body, scale = actor.module[0].module
+    return torch.cat([t.detach().reshape(-1) for m in _linears(body) for t in (m.weight, m.bias)] +
+                     [scale.state_independent_scale.detach()])
+
+
+@pytest.fixture(scope="module")
+def sb3_update():
+    """One sb3-contrib TRPO update: (the rollout as a TensorDict, our actor at its weights before, its params after)."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    torch.manual_seed(0)
+    venv = make_vec_env(_Tracking, n_envs=2, seed=0)
+    model = sb3_contrib.TRPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_critic_updates=1, cg_max_steps=15,
+                             cg_damping=0.1, line_search_shrinking_factor=0.8, line_search_max_iter=10,
+                             target_kl=0.01, normalize_advantage=True, seed=0, device="cpu",
+                             policy_kwargs={"net_arch": [HIDDEN, HIDDEN]})
+    captured = {}
+    train = model.train
+
+    def capture_then_train():
+        buf = model.rollout_buffer
+        n = buf.buffer_size * buf.n_envs
+
+        def flat(x):
+            return torch.as_tensor(buf.swap_and_flatten(x.copy()), dtype=torch.float32)
+
+        captured["td"] = TensorDict({"observation": flat(buf.observations), "action": flat(buf.actions),
+                                     "action_log_prob": flat(buf.log_probs).reshape(n),
+                                     "advantage": flat(buf.advantages).reshape(n, 1)}, batch_size=[n])
+        captured["actor"] = _our_actor_from(model.policy)
+        captured["before"] = _sb3_actor_params(model.policy)
+        train()
+        captured["after"] = _sb3_actor_params(model.policy)
+
+    model.train = capture_then_train
+    model.learn(total_timesteps=128)
+    return captured
+
+
+def _our_step(update, **kwargs):
+    actor = update["actor"]
+    state = {k: v.clone() for k, v in actor.state_dict().items()}
+    try:
+        info = TRPOLoss(actor, delta=0.01, damping=0.1, cg_iters=15, backtrack_ratio=0.8, max_backtracks=9,
+                        normalize_advantage=True, functional=False, **kwargs).step(update["td"])
+        return info, _our_params(actor)
+    finally:
+        actor.load_state_dict(state)
+
+
+def test_sb3_contrib_conventions_give_its_trpo_step_on_the_same_rollout(sb3_update):
+    theirs = sb3_update["after"] - sb3_update["before"]
+    assert theirs.norm() > 1e-3  # sb3-contrib accepted a step: there is something to compare
+    info, after = _our_step(sb3_update, kl_action_reduction="mean", kl_direction="new_old", damped_step_size=True)
+    assert bool(info["accepted"])
+    ours = after - sb3_update["before"]
+    torch.testing.assert_close(ours, theirs, rtol=0, atol=1e-5 * float(theirs.abs().max()))
+
+
+def test_the_joint_kl_takes_a_smaller_step_than_sb3_contrib(sb3_update):
+    """The paper's KL sums the 3 dimensions' KLs: with the same delta, its trust region is 3x narrower."""
+    theirs = sb3_update["after"] - sb3_update["before"]
+    info, after = _our_step(sb3_update, kl_direction="new_old", damped_step_size=True)
+    ours = after - sb3_update["before"]
+    assert bool(info["accepted"]) and float(info["kl"]) <= 0.01
+    assert (ours - theirs).norm() > 0.05 * theirs.norm()
