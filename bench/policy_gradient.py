@@ -13,7 +13,11 @@ with eps 1e-5 for both):
   PPO   batch 1024 (Pendulum) / 2048 (Hopper), 10 epochs of 64-sample minibatches, clip 0.2, GAE lambda 0.95,
         value loss 0.5 x MSE, no entropy bonus, advantages standardised per minibatch, gradient norm <= 0.5
   TRPO  same batches, KL radius 0.01, 15 CG iterations, damping 0.1, backtracking 0.8 x 10, advantages
-        standardised; critic: 10 epochs of 128-sample minibatches of MSE, no gradient clipping
+        standardised; critic: 10 epochs of 128-sample minibatches of MSE, no gradient clipping. The radius bounds
+        our joint KL of the policy (the paper's) but sb3-contrib's KL averaged over the action dimensions, a
+        region d times wider for d dimensions (3 on Hopper, 1 on Pendulum); the configuration "sb3-contrib's KL
+        (mean over action dims), step size and direction" takes sb3-contrib's update exactly
+        (bench/trpo_peer_update.py checks it on the same rollouts)
   gamma 0.9 and learning rate 1e-3 on Pendulum-v1 (the rl-zoo settings); 0.99 and 3e-4 (PPO) / 1e-3 (TRPO) on
   Hopper-v5 (the libraries' defaults)
 
@@ -65,7 +69,7 @@ CONFIGS = [
     ("rlblocks TRPOLoss", "ours", "trpo", "ours", []),
     ("rlblocks TRPOLoss, --compile true", "ours", "trpo", "ours", ["--compile", "true"]),
     ("rlblocks TRPOLoss, --damped-step-size true", "ours", "trpo", "ours", ["--damped-step-size", "true"]),
-    ("rlblocks TRPOLoss, sb3-contrib's step size and KL", "ours", "trpo", "ours",
+    ("rlblocks TRPOLoss, sb3-contrib's step size and KL direction", "ours", "trpo", "ours",
      ["--damped-step-size", "true", "--kl-direction", "new_old"]),
     ("rlblocks TRPOLoss, sb3-contrib's KL (mean over action dims), step size and direction", "ours", "trpo", "ours",
      ["--damped-step-size", "true", "--kl-direction", "new_old", "--kl-action-reduction", "mean"]),
