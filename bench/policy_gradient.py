@@ -40,6 +40,7 @@ import argparse
 import json
 import math
 import os
+import shlex
 import statistics
 import subprocess
 import sys
@@ -237,7 +238,7 @@ def update_results(path: str, text: str, argv, block: str = "output") -> None:
     from _results import write_block
 
     begin, end = markers(block)
-    cmd = "python bench/policy_gradient.py " + " ".join(argv)
+    cmd = "python bench/policy_gradient.py " + shlex.join(argv)
     write_block(path, begin=begin, end=end, heading=HEADING, command=cmd, report=text)
 
 
