@@ -164,6 +164,22 @@ def test_trpo_kl_action_reduction_mean_constrains_the_per_dimension_average(buil
         TRPOLoss(actor, kl_action_reduction="max")
 
 
+@pytest.mark.parametrize("kind", ["categorical", "tanh_normal"])
+def test_trpo_kl_action_reduction_counts_action_dimensions_not_categories(builders, kind):
+    """A Categorical action is one dimension (mean == sum, whatever the number of categories); a 2-d TanhNormal's
+    Monte Carlo KL is divided by 2: the "mean" step with delta equals the "sum" step with 2 delta and 2 damping."""
+    actor = builders["actor"](kind)
+    td = builders["batch"](actor, n=256)
+    d = 1 if kind == "categorical" else 2
+    steps = []
+    for reduction, scale in (("mean", 1), ("sum", d)):
+        clone = copy.deepcopy(actor)
+        info = TRPOLoss(clone, delta=0.02 * scale, damping=0.1 * scale, kl_action_reduction=reduction).step(td)
+        assert bool(info["accepted"])
+        steps.append(torch.cat([p.detach().reshape(-1) for p in clone.parameters()]))
+    torch.testing.assert_close(steps[0], steps[1], rtol=1e-4, atol=1e-6)
+
+
 def test_trpo_restores_the_actor_bit_for_bit_when_no_candidate_meets_the_constraint():
     module, actor, td = _scale_problem()
     state = _state(actor)
