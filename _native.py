@@ -15,7 +15,7 @@ import shutil
 
 import torch
 
-__all__ = ["SPLITMIX64", "build", "native_available", "random_keys"]
+__all__ = ["SPLITMIX64", "LazyExtension", "arm_index_error", "build", "native_available", "random_keys"]
 
 # The C++ head of the kernels that draw random numbers: the headers and SplitMix64's finaliser (Steele, Lea & Flood
 # 2014, "Fast splittable pseudorandom number generators"); the j-th word of a stream is mix64(key + j * 0x9E37...).
@@ -75,3 +75,25 @@ def build(name: str, source: str, functions: list[str], flags: list[str], ldflag
         _built[full] = load_inline(full, cpp_sources=source, functions=functions, extra_cflags=list(flags),
                                    extra_ldflags=list(ldflags), verbose=False)
     return _built[full]
+
+
+class LazyExtension:
+    """A kernel module's extension, built by :func:`build` at the first call and then held: ``ext()`` is the
+    compiled module (the hot paths call it every step, so it must not rehash the source each time)."""
+
+    def __init__(self, name: str, source: str, functions: list[str], flags: list[str], ldflags: list[str] = (), *,
+                 what: str, fallback: str) -> None:
+        self._args = (name, source, functions, flags, ldflags)
+        self._what, self._fallback = what, fallback
+        self._module = None
+
+    def __call__(self):
+        if self._module is None:
+            self._module = build(*self._args, what=self._what, fallback=self._fallback)
+        return self._module
+
+
+def arm_index_error(action, row: int, num_arms: int, batch_shape) -> ValueError:
+    """The kernels' error for an arm index outside ``[0, K)`` at flat instance ``row`` of ``action``."""
+    return ValueError(f"action {int(action.reshape(-1)[row])} at instance {row} (flat index into batch_size "
+                      f"{tuple(batch_shape)}) is not an arm index in [0, {num_arms})")

@@ -19,8 +19,9 @@ def _as_float(x, device) -> Tensor:
     return x.to(device=device, dtype=x.dtype if x.is_floating_point() else torch.get_default_dtype())
 
 
-def _seed_from_global() -> int:
-    return int(torch.empty((), dtype=torch.int64).random_().item())
+def _draw_seed(generator: torch.Generator | None = None) -> int:
+    """A seed drawn from ``generator`` (torch's global RNG when None)."""
+    return int(torch.empty((), dtype=torch.int64).random_(generator=generator).item())
 
 
 class _BanditBase(EnvBase):
@@ -45,13 +46,13 @@ class _BanditBase(EnvBase):
             shape=b, device=device,
         )
         self._float = dtype
-        self._set_seed(_seed_from_global() if seed is None else seed)
+        self._set_seed(_draw_seed() if seed is None else seed)
 
     # --- randomness -------------------------------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
         self._stream = None  # BanditEnv(fused=True): [key, counter], the key drawn from rng at the first pull
         self.rng = torch.Generator(device=self.device)
-        self.rng.manual_seed(_seed_from_global() if seed is None else int(seed))
+        self.rng.manual_seed(_draw_seed() if seed is None else int(seed))
 
     def _init_fused(self, fused: bool) -> None:
         """``fused=True``: build (or load) the C++ pulls now, so that a missing compiler is said at construction."""
@@ -66,7 +67,7 @@ class _BanditBase(EnvBase):
 
     def _gen(self) -> torch.Generator:
         if self.rng.device != self.device:  # moved with .to(): continue the stream on the new device
-            self._set_seed(int(torch.empty((), dtype=torch.int64).random_(generator=self.rng).item()))
+            self._set_seed(_draw_seed(self.rng))
         return self.rng
 
     def _check_action(self, action: Tensor) -> Tensor:
@@ -86,11 +87,11 @@ class _BanditBase(EnvBase):
 
     # --- EnvBase ----------------------------------------------------------------------------------------------
     def _zeros(self) -> TensorDict:
-        b = tuple(self.batch_size)
+        b = self._shape
         zero = torch.zeros((*b, 1), dtype=self._float, device=self.device)
         false = torch.zeros((*b, 1), dtype=torch.bool, device=self.device)
         data = {"optimal_mean": zero, "chosen_mean": zero.clone(), "done": false, "terminated": false.clone()}
-        return TensorDict(data, batch_size=self.batch_size, device=self.device)
+        return TensorDict(data, batch_size=b, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         out = self._zeros()

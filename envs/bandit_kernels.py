@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from torch import Tensor
 
-from .._native import SPLITMIX64, build
+from .._native import SPLITMIX64, LazyExtension, arm_index_error
 
 __all__ = ["bernoulli_pull", "contextual_pull", "load"]
 
@@ -156,33 +156,24 @@ std::vector<torch::Tensor> contextual_pull(torch::Tensor theta_t, torch::Tensor 
 # -ffast-math lets gcc call glibc's vector log / sin / cos (libmvec) in the Box-Muller loop; every input there is
 # finite (u1 in (0, 1)), and the Bernoulli comparison is exact either way.
 _FLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp-simd"]
-_module = None
-
-
-def _load():
-    global _module
-    if _module is None:
-        _module = build("rlblocks_bandit_env", _SOURCE, ["bernoulli_pull", "contextual_pull"], _FLAGS, ["-lmvec"],
-                        what="a bandit env with fused=True", fallback="build it with fused=False otherwise")
-    return _module
+_kernels = LazyExtension("rlblocks_bandit_env", _SOURCE, ["bernoulli_pull", "contextual_pull"], _FLAGS, ["-lmvec"],
+                         what="a bandit env with fused=True", fallback="build it with fused=False otherwise")
 
 
 def load() -> None:
     """Build (or load from torch's extension cache) the kernel now; raises when it cannot be built here."""
-    _load()
+    _kernels()
 
 
 def bernoulli_pull(means: Tensor, action: Tensor, key: int, counter: int) -> tuple[Tensor, Tensor] | None:
     """``(reward, mu_a)`` ``[*B]`` for ``means [*B, K]`` (CPU, float32/float64, contiguous) and ``action [*B]``
     (int64, contiguous), from numbers ``counter .. counter + N - 1`` of the stream ``key``; None where the kernel
     does not apply. An arm outside ``[0, K)`` raises ``ValueError`` and draws nothing."""
-    out = (_module or _load()).bernoulli_pull(means, action, key, counter)
+    out = _kernels().bernoulli_pull(means, action, key, counter)
     if len(out) == 2:
         return out[0], out[1]
     if out:
-        i = int(out[0])
-        raise ValueError(f"action {int(action.reshape(-1)[i])} at instance {i} (flat index into batch_size "
-                         f"{tuple(means.shape[:-1])}) is not an arm index in [0, {means.shape[-1]})")
+        raise arm_index_error(action, int(out[0]), means.shape[-1], means.shape[:-1])
     return None
 
 
@@ -194,11 +185,9 @@ def contextual_pull(theta_t: Tensor, context_t: Tensor, action: Tensor, noise_st
     ``z / sqrt(d)``, from the normals of pairs ``counter ..`` of the stream ``key`` (the caller advances its counter
     by ``ceil(N (d + 1) / 2)``); None where the kernel does not apply. An arm outside ``[0, K)`` raises
     ``ValueError`` and draws nothing."""
-    out = (_module or _load()).contextual_pull(theta_t, context_t, action, noise_std, sphere, key, counter)
+    out = _kernels().contextual_pull(theta_t, context_t, action, noise_std, sphere, key, counter)
     if len(out) == 5:
         return tuple(out)
     if out:
-        i = int(out[0])
-        raise ValueError(f"action {int(action.reshape(-1)[i])} at instance {i} (flat index into the batch) is not an "
-                         f"arm index in [0, {theta_t.shape[0]})")
+        raise arm_index_error(action, int(out[0]), theta_t.shape[0], action.shape)
     return None

@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from . import bandit_kernels
-from ._bandit_base import _as_float, _BanditBase, _seed_from_global
+from ._bandit_base import _as_float, _BanditBase, _draw_seed
 from .contextual_bandit import ContextualBanditEnv
 
 __all__ = ["BanditEnv", "ContextualBanditEnv"]
@@ -79,7 +79,7 @@ class BanditEnv(_BanditBase):
         uniformly random index per instance (drawn from ``seed``), so lowest-index tie-breaking gains nothing."""
         if not 0 < gap <= best_mean:
             raise ValueError(f"need 0 < gap <= best_mean; got gap={gap}, best_mean={best_mean}")
-        g = torch.Generator().manual_seed(_seed_from_global() if seed is None else seed + 1)
+        g = torch.Generator().manual_seed(_draw_seed() if seed is None else seed + 1)
         means = torch.full((*batch_size, num_arms), best_mean - gap)
         best = torch.randint(num_arms, tuple(batch_size), generator=g)
         means.scatter_(-1, best.unsqueeze(-1), best_mean)

@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from . import bandit_kernels
-from ._bandit_base import _as_float, _BanditBase, _seed_from_global
+from ._bandit_base import _as_float, _BanditBase, _draw_seed
 
 __all__ = ["ContextualBanditEnv"]
 
@@ -52,7 +52,7 @@ class ContextualBanditEnv(_BanditBase):
     def random(cls, num_arms: int, dim: int, batch_size: Sequence[int] = (), *, seed: int | None = None,
                device=None, dtype: torch.dtype | None = None, **kwargs) -> ContextualBanditEnv:
         """Arm parameters uniform on the unit sphere (drawn from ``seed``), so means ``x^T theta_a`` lie in [-1, 1]."""
-        g = torch.Generator().manual_seed(_seed_from_global() if seed is None else seed + 1)
+        g = torch.Generator().manual_seed(_draw_seed() if seed is None else seed + 1)
         theta = torch.randn((*batch_size, num_arms, dim), generator=g, dtype=dtype or torch.get_default_dtype())
         return cls(theta / theta.norm(dim=-1, keepdim=True), seed=seed, device=device, **kwargs)
 

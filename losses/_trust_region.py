@@ -53,9 +53,10 @@ class _NaturalGradientProblem:
                                  "use kl_direction='old_new'") from err
         else:
             kl = self._old_new_kl(new)
-        dims = math.prod(new.event_shape) * kl.numel() // max(self.td.numel(), 1)  # action dims per sample
+        mean_over_dims = getattr(self.loss, "kl_action_reduction", "sum") == "mean"  # sb3-contrib's convention
+        dims = math.prod(new.event_shape) * kl.numel() // max(self.td.numel(), 1) if mean_over_dims else 1
         kl = sum_to_batch(kl, self.td.batch_size, "KL").unsqueeze(-1)
-        if getattr(self.loss, "kl_action_reduction", "sum") == "mean":  # sb3-contrib's: the per-dimension average
+        if mean_over_dims:  # the per-dimension average: dims action dimensions per sample
             kl = kl / dims
         return self.loss._reduce_loss(kl, self.td, reduction="mean")
 

@@ -22,7 +22,7 @@ import math
 import torch
 from torch import Tensor
 
-from .._native import build, native_available
+from .._native import LazyExtension, arm_index_error, native_available
 
 __all__ = ["UCBIndex", "load", "native_available", "observe_counts"]
 
@@ -178,20 +178,13 @@ torch::Tensor ucb_select(torch::Tensor counts, torch::Tensor sums, torch::Tensor
 # No -ffast-math: the checks need NaN and inf, and the index IEEE-exact arithmetic (-ffp-contract=off: no FMA, so
 # every lane rounds alike). -fno-math-errno only lets sqrt be one instruction (errno is never read).
 _FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-ffp-contract=off", "-fopenmp-simd"]
-_module = None
-
-
-def _load():
-    global _module
-    if _module is None:
-        _module = build("rlblocks_count_kernels", _SOURCE, ["observe_counts", "ucb_select"], _FLAGS,
-                        what="a bandit agent with fused=True", fallback="build it with fused=False otherwise")
-    return _module
+_kernels = LazyExtension("rlblocks_count_kernels", _SOURCE, ["observe_counts", "ucb_select"], _FLAGS,
+                         what="a bandit agent with fused=True", fallback="build it with fused=False otherwise")
 
 
 def load() -> None:
     """Build (or load from torch's extension cache) the kernels now; raises when they cannot be built here."""
-    _load()
+    _kernels()
 
 
 class UCBIndex:
@@ -212,7 +205,7 @@ class UCBIndex:
         other than CPU, another dtype, a non-contiguous buffer)."""
         if self.table.dtype != counts.dtype:
             self.table = torch.empty(0, dtype=counts.dtype)
-        return (_module or _load()).ucb_select(counts, sums, self.table, self.stamp, width)
+        return _kernels().ucb_select(counts, sums, self.table, self.stamp, width)
 
 
 def observe_counts(counts: Tensor, sums: Tensor, action: Tensor, reward: Tensor,
@@ -225,7 +218,7 @@ def observe_counts(counts: Tensor, sums: Tensor, action: Tensor, reward: Tensor,
     ``bounds`` (``hint`` is appended to that message)."""
     lo, hi = bounds if bounds is not None else (0.0, 0.0)
     table, stamp = (index.table, index.stamp) if index is not None else (None, None)
-    kernel = (_module or _load()).observe_counts
+    kernel = _kernels().observe_counts
     bad = kernel(counts, sums, action, reward, bounds is not None, lo, hi, table, stamp)
     if bad == -2 and action.numel() == reward.numel() == counts.numel() // counts.shape[-1] and \
             action.device == reward.device == counts.device:  # another dtype or layout: convert, and try again
@@ -233,9 +226,9 @@ def observe_counts(counts: Tensor, sums: Tensor, action: Tensor, reward: Tensor,
         bad = kernel(counts, sums, action, reward, bounds is not None, lo, hi, table, stamp)
     if bad >= 0:
         k, (arm, value) = counts.shape[-1], (int(action.reshape(-1)[bad]), float(reward.reshape(-1)[bad]))
-        where = f"instance {bad} (flat index into batch_size {tuple(counts.shape[:-1])})"
         if not 0 <= arm < k:
-            raise ValueError(f"action {arm} at {where} is not an arm index in [0, {k})")
+            raise arm_index_error(action, bad, k, counts.shape[:-1])
+        where = f"instance {bad} (flat index into batch_size {tuple(counts.shape[:-1])})"
         if bounds is not None and math.isfinite(value):
             raise ValueError(f"reward {value} at {where} lies outside [{lo}, {hi}], which this agent needs{hint}")
         raise ValueError(f"reward {value} at {where} is not finite: check the environment's reward")

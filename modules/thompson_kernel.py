@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .._native import SPLITMIX64, build, random_keys
+from .._native import SPLITMIX64, LazyExtension, random_keys
 
 __all__ = ["beta_argmax", "thompson_argmax"]
 
@@ -119,15 +119,8 @@ std::vector<torch::Tensor> beta_argmax(torch::Tensor a, torch::Tensor b, double 
 
 # -ffast-math lets gcc call glibc's vector math (libmvec); every input is finite here (u1, u2 in (0, 1), a, b >= 1).
 _FLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp-simd"]
-_module = None
-
-
-def _load():
-    global _module
-    if _module is None:
-        _module = build("rlblocks_thompson_bb", _SOURCE, ["beta_argmax"], _FLAGS, ["-lmvec"],
+_kernel = LazyExtension("rlblocks_thompson_bb", _SOURCE, ["beta_argmax"], _FLAGS, ["-lmvec"],
                         what="ThompsonSampling(sampler='fused')", fallback="use sampler='cheng' otherwise")
-    return _module
 
 
 def beta_argmax(a: Tensor, b: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
@@ -167,5 +160,5 @@ def _rows(x: Tensor, k: int) -> Tensor:
 
 def _call(a: Tensor, b: Tensor, prior_a: float, prior_b: float, counts: bool, generator, lead):
     s1, s2 = random_keys(2, generator)
-    x, action = (_module or _load()).beta_argmax(a, b, prior_a, prior_b, counts, s1, s2)
+    x, action = _kernel().beta_argmax(a, b, prior_a, prior_b, counts, s1, s2)
     return x.view(*lead, a.shape[-1]), action.view(lead)

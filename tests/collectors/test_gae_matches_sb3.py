@@ -30,6 +30,7 @@ def test_torchrl_gae_on_vector_gym_env_equals_sb3_rollout_buffer():
         loss = TRPOLoss(actor, critic, functional=False)
         loss.make_value_estimator(ValueEstimators.GAE, gamma=GAMMA, lmbda=LAMBDA)
         loss.value_estimator(data)
+        # the critic's values recomputed here, not the estimator's cached ones: a wrong observation there must show
         values = critic(data.select("observation").clone())["state_value"].squeeze(-1)
         next_values = critic(data["next"].select("observation").clone())["state_value"].squeeze(-1)
     nxt = data["next"]

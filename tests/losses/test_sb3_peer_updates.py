@@ -52,18 +52,31 @@ def _linears(module):
     return [m for m in module.modules() if isinstance(m, torch.nn.Linear)]
 
 
+def _sb3_layers(policy, part: str):
+    """The Linear layers of SB3's actor (``part="policy"``) or critic (``"value"``), input to output."""
+    head = policy.action_net if part == "policy" else policy.value_net
+    return [*_linears(getattr(policy.mlp_extractor, f"{part}_net")), head]
+
+
+def _flat_linears(layers, *extra):
+    return torch.cat([t.detach().reshape(-1) for m in layers for t in (m.weight, m.bias)] + [t.detach() for t in extra])
+
+
+def _copy_linears(ours, theirs):
+    with torch.no_grad():
+        for a, b in zip(ours, theirs, strict=True):
+            a.weight.copy_(b.weight), a.bias.copy_(b.bias)
+
+
 def _sb3_actor_params(policy):
-    layers = [*_linears(policy.mlp_extractor.policy_net), policy.action_net]
-    return torch.cat([t.detach().reshape(-1) for m in layers for t in (m.weight, m.bias)] + [policy.log_std.detach()])
+    return _flat_linears(_sb3_layers(policy, "policy"), policy.log_std)
 
 
 def _our_actor_from(policy):
     body = MLP(in_features=OBS, out_features=ACT, num_cells=[HIDDEN, HIDDEN], activation_class=torch.nn.Tanh)
     net = torch.nn.Sequential(body, AddStateIndependentNormalScale(ACT))
+    _copy_linears(_linears(body), _sb3_layers(policy, "policy"))
     with torch.no_grad():
-        for ours, theirs in zip(_linears(body), [*_linears(policy.mlp_extractor.policy_net), policy.action_net],
-                                strict=True):
-            ours.weight.copy_(theirs.weight), ours.bias.copy_(theirs.bias)
         net[1].state_independent_scale.copy_(policy.log_std)
     module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
     return ProbabilisticActor(module, in_keys=["loc", "scale"], distribution_class=IndependentNormal,
@@ -72,20 +85,12 @@ def _our_actor_from(policy):
 
 def _our_params(actor):
     body, scale = actor.module[0].module
-    return torch.cat([t.detach().reshape(-1) for m in _linears(body) for t in (m.weight, m.bias)] +
-                     [scale.state_independent_scale.detach()])
-
-
-def _flat_linears(layers):
-    return torch.cat([t.detach().reshape(-1) for m in layers for t in (m.weight, m.bias)])
+    return _flat_linears(_linears(body), scale.state_independent_scale)
 
 
 def _our_critic_from(policy):
     net = MLP(in_features=OBS, out_features=1, num_cells=[HIDDEN, HIDDEN], activation_class=torch.nn.Tanh)
-    with torch.no_grad():
-        for ours, theirs in zip(_linears(net), [*_linears(policy.mlp_extractor.value_net), policy.value_net],
-                                strict=True):
-            ours.weight.copy_(theirs.weight), ours.bias.copy_(theirs.bias)
+    _copy_linears(_linears(net), _sb3_layers(policy, "value"))
     return ValueOperator(net, in_keys=["observation"])
 
 
@@ -102,7 +107,7 @@ def _rollout(model):
                        "value_target": flat(buf.returns).reshape(n, 1)}, batch_size=[n])
 
 
-def _capture(model, extra=lambda captured: None):
+def _capture(model):
     """Wrap ``model.train``: record the rollout, our modules at the peer's weights, numpy's RNG state and the
     peer's parameters before and after its update."""
     captured, train = {}, model.train
@@ -114,8 +119,7 @@ def _capture(model, extra=lambda captured: None):
         captured["np_state"] = np.random.get_state()
         train()
         captured["after"] = _sb3_actor_params(model.policy)
-        captured["critic_after"] = _flat_linears([*_linears(model.policy.mlp_extractor.value_net),
-                                                  model.policy.value_net])
+        captured["critic_after"] = _flat_linears(_sb3_layers(model.policy, "value"))
 
     model.train = capture_then_train
     return captured
