@@ -44,8 +44,17 @@ _REPO_ID = re.compile(r"[\w.-]+/[\w.-]+")
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 
 
+#: Present at a dataset's root while a ``LeRobotWriter`` writes it, removed by ``finalize()``: a folder holding it is an
+#: unfinished write (the writer crashed or was killed), continued with ``LeRobotWriter(root, fps=..., resume=True)``.
+UNFINISHED_MARKER = ".rlblocks-unfinished.json"
+
+
 class LeRobotFormatError(ValueError):
     """A LeRobot folder that does not hold what its metadata promises; the message names the file and the fix."""
+
+
+class UnfinishedWriteError(LeRobotFormatError):
+    """The folder is a write in progress or an interrupted one (it holds :data:`UNFINISHED_MARKER`)."""
 
 
 def resolve_root(source: str | os.PathLike, revision: str | None = None) -> Path:
