@@ -56,10 +56,10 @@ def test_hand_computed_target_and_loss():
     # y_0 = 1 + 0.5 * max(3, -2) = 2.5 against Q(s, 0) = 1; y_1 = -1 (terminal) against Q(s, 1) = 2
     assert out["target_value"].item() == pytest.approx((2.5 - 1.0) / 2)
     assert out["q_value"].item() == pytest.approx(1.5)
-    assert out["loss_value"].item() == pytest.approx(((1 - 2.5) ** 2 + (2 + 1) ** 2) / 2)
+    assert out["loss"].item() == pytest.approx(((1 - 2.5) ** 2 + (2 + 1) ** 2) / 2)
     assert out["td_error"].item() == pytest.approx((1.5 + 3.0) / 2)
     torch.testing.assert_close(td["td_error"], torch.tensor([[2.25], [9.0]]))
-    out["loss_value"].backward()
+    out["loss"].backward()
     # d/dW of mean (Q(s,a) - y)^2 with y fixed: only the taken rows, 2 (Q - y) s / 2
     torch.testing.assert_close(lin.weight.grad, torch.tensor([[-1.5, -1.5], [3.0, 3.0]]))
 
@@ -84,7 +84,7 @@ def test_functional_targets():
 @pytest.mark.parametrize("reduction", ["mean", "none"])
 def test_equals_torchrl_dqn_loss(spec, loss_function, double, reduction):
     actor = make_actor(spec)
-    ours = FittedQLoss(actor, gamma=0.9, loss_function=loss_function, double=double, reduction=reduction)
+    ours = FittedQLoss(actor, gamma=0.9, loss_function=loss_function, double_dqn=double, reduction=reduction)
     theirs = DQNLoss(copy.deepcopy(actor), loss_function=loss_function, delay_value=True, double_dqn=double,
                      reduction=reduction)
     theirs.make_value_estimator(gamma=0.9)
@@ -95,14 +95,14 @@ def test_equals_torchrl_dqn_loss(spec, loss_function, double, reduction):
     perturb_(theirs.value_network_params)
     batch = make_batch(spec)
     a, b = ours(batch.clone()), theirs(batch.clone())
-    torch.testing.assert_close(a["loss_value"], b["loss"])
-    a["loss_value"].sum().backward()
+    torch.testing.assert_close(a["loss"], b["loss"])
+    a["loss"].sum().backward()
     b["loss"].sum().backward()
     for (_, pa), (_, pb) in zip(sorted(ours.named_parameters()), sorted(theirs.named_parameters()), strict=True):
         torch.testing.assert_close(pa.grad, pb.grad)
     for _ in range(5):
         up_ours.step(), up_theirs.step()
-    torch.testing.assert_close(ours(batch.clone())["loss_value"], theirs(batch.clone())["loss"])
+    torch.testing.assert_close(ours(batch.clone())["loss"], theirs(batch.clone())["loss"])
 
 
 def test_the_target_network_is_used_until_it_is_updated():
@@ -174,21 +174,21 @@ def test_set_keys_and_in_keys():
     batch = make_batch(spec)
     batch.rename_key_("action", "act")
     batch.rename_key_(("next", "reward"), ("next", "rew"))
-    assert torch.isfinite(loss(batch)["loss_value"])
+    assert torch.isfinite(loss(batch)["loss"])
     with pytest.raises(ValueError, match="not an accepted tensordict key"):
-        loss.set_keys(advantage="adv")
+        loss.set_keys(state_value="v")
 
 
 def test_priority_weights_give_the_weighted_mean():
     spec = Categorical(2)
     loss = FittedQLoss(make_actor(spec), delay_value=False, reduction="none")
     batch = make_batch(spec, n=8)
-    per_sample = loss(batch.clone())["loss_value"]
+    per_sample = loss(batch.clone())["loss"]
     w = torch.linspace(0.5, 2.0, 8)
     batch["priority_weight"] = w
     loss.reduction = "mean"
     # importance-weighted mean, as TorchRL's losses reduce with prioritized-replay weights
-    torch.testing.assert_close(loss(batch)["loss_value"], (w * per_sample).sum() / w.sum())
+    torch.testing.assert_close(loss(batch)["loss"], (w * per_sample).sum() / w.sum())
 
 
 def test_argument_errors():
@@ -196,10 +196,10 @@ def test_argument_errors():
     with pytest.raises(ValueError, match="loss_function"):
         FittedQLoss(actor, loss_function="huber")
     with pytest.raises(ValueError, match="delay_value=True"):
-        FittedQLoss(actor, double=True, delay_value=False)
+        FittedQLoss(actor, double_dqn=True, delay_value=False)
     with pytest.raises(ValueError, match="gamma"):
         FittedQLoss(actor, gamma=1.5)
-    with pytest.raises(TypeError, match="TensorDict module"):
+    with pytest.raises(TypeError, match="needs action_space=.*TensorDict module"):
         FittedQLoss(nn.Linear(4, 2))
-    with pytest.raises(ValueError, match="one_hot' and 'categorical"):
-        FittedQLoss(actor, action_space="binary")
+    with pytest.raises(ValueError, match="'one_hot', 'categorical'"):
+        FittedQLoss(actor, action_space="ternary")
