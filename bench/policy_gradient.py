@@ -89,7 +89,7 @@ def run_ours(task: dict, algo: str, seed: int, frames: int, envs: int, eval_epis
             "--num-envs", envs, "--gamma", task["gamma"], "--lr", task["lr"]["trpo" if algo == "trpo" else "ppo"],
             "--gae-lambda", 0.95, "--adam-eps", 1e-5, "--critic-loss", "l2", "--normalize-advantage", "true",
             "--policy", "normal", "--hidden", 64, "--ortho-init", "true", "--seed", seed,
-            "--eval-episodes", eval_episodes, "--checkpoint-every", 10**9,
+            "--eval-episodes", eval_episodes, "--checkpoint-every", 10**9, "--overwrite", "true",
             "--out-dir", f"/tmp/rlblocks-bench/{task['env']}-{algo}{tag}-{seed}"]
     if algo == "trpo":
         args += ["--minibatch-size", 128, "--epochs", 10, "--delta", 0.01, "--cg-iters", 15, "--critic-coeff", 1.0,

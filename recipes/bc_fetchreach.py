@@ -12,34 +12,45 @@ one with the scripted expert (the ``record`` recipe) into the output folder. Log
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-from rlblocks.recipes._config import parse_config
-from rlblocks.recipes.common import plot_learning_curve, seed_everything
+from rlblocks.recipes._config import flag, parse_config, registered_env, valid_device
+from rlblocks.recipes.common import (
+    RunDir,
+    find_dataset,
+    load_checkpoint,
+    plot_learning_curve,
+    recipe_name,
+    save_checkpoint,
+    seed_everything,
+)
 from rlblocks.recipes.record import KEY_MAP, record_demos
 
 
 @dataclass
 class Config:
-    dataset: str = field(default="", metadata={"help": "LeRobot folder (default OUT_DIR/demos, recorded if missing)"})
-    demos: int = field(default=0, metadata={"help": "train on the first DEMOS episodes (0: all)"})
-    record_episodes: int = field(default=20, metadata={"help": "episodes to record when the dataset is missing"})
-    noise: float = field(default=0.1, metadata={"help": "expert action noise when recording"})
-    env: str = field(default="FetchReach-v4", metadata={"help": "the env the policy is evaluated on"})
-    steps: int = field(default=2000, metadata={"help": "gradient steps"})
-    batch_size: int = field(default=128, metadata={"help": "frames per gradient step"})
-    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
-    hidden: int = field(default=256, metadata={"help": "width of the actor's two hidden layers"})
-    eval_episodes: int = field(default=100, metadata={"help": "evaluation episodes (success rate)"})
-    max_steps: int = field(default=50, metadata={"help": "steps per evaluation episode (FetchReach's limit)"})
-    log_every: int = field(default=50, metadata={"help": "steps between logged (averaged) losses"})
-    seed: int = field(default=0, metadata={"help": "random seed"})
-    device: str = field(default="cpu", metadata={"help": "torch device (policy, data and env outputs)"})
-    out_dir: str = field(default="outputs/bc-fetchreach", metadata={"help": "CSV log, PNG, recorded demos"})
+    dataset: str = flag("", "LeRobot folder (default OUT_DIR/demos, recorded if missing)")
+    demos: int = flag(0, "train on the first DEMOS episodes (0: all)", range="[0, inf)")
+    record_episodes: int = flag(20, "episodes to record when the dataset is missing", range="[1, inf)")
+    noise: float = flag(0.1, "expert action noise when recording", range="[0, inf)")
+    env: str = flag("FetchReach-v4", "the env the policy is evaluated on", check=registered_env)
+    steps: int = flag(2000, "gradient steps", range="[1, inf)", shapes_run=False)
+    batch_size: int = flag(128, "frames per gradient step", range="[1, inf)")
+    lr: float = flag(1e-3, "Adam learning rate", range="(0, inf)")
+    hidden: int = flag(256, "width of the actor's two hidden layers", range="[1, inf)")
+    eval_episodes: int = flag(100, "evaluation episodes (success rate)", range="[0, inf)", shapes_run=False)
+    max_steps: int = flag(50, "steps per evaluation episode (FetchReach's limit)", range="[1, inf)", shapes_run=False)
+    log_every: int = flag(50, "steps between logged (averaged) losses", range="[1, inf)")
+    seed: int = flag(0, "random seed", range="[0, inf)")
+    device: str = flag("cpu", "torch device (policy, data and env outputs)", check=valid_device, shapes_run=False)
+    out_dir: str = flag("outputs/bc-fetchreach", "CSV log, checkpoint, PNG, recorded demos")
+    checkpoint_every: int = flag(10, "logged chunks (of --log-every steps) between checkpoints", range="[1, inf)")
+    resume: bool = flag(False, "continue the run in --out-dir from its checkpoint (same settings)")
+    overwrite: bool = flag(False, "replace the run in --out-dir (only the files this recipe writes)")
 
 
 def make_actor(obs_dim: int, act_dim: int, hidden: int, device: str = "cpu"):
@@ -52,13 +63,28 @@ def make_actor(obs_dim: int, act_dim: int, hidden: int, device: str = "cpu"):
     return TensorDictModule(net, in_keys=["observation"], out_keys=["action"]).to(device)
 
 
-def ensure_dataset(dataset: str, out: Path, *, episodes: int, noise: float, env_id: str, seed: int) -> Path:
-    """``dataset`` if given and present, else a fresh expert recording at ``dataset`` (or ``out/demos``)."""
-    root = Path(dataset) if dataset else out / "demos"
-    if not (root / "meta" / "info.json").is_file():
+def ensure_dataset(dataset: str, out: Path, *, episodes: int, noise: float, env_id: str, seed: int,
+                   run: RunDir | None = None) -> Path:
+    """``dataset`` (or ``out/demos``) if it holds the described demonstrations, else a fresh expert recording there
+    (only into a missing or empty folder; see :func:`find_dataset`). ``run``: the run folder that notes what it
+    recorded (opened before recording)."""
+    settings = {"env": env_id, "noise": noise, "seed": seed}
+    root, present = find_dataset(dataset, out, episodes=episodes, settings=settings, robot_type=robot_of(env_id),
+                                 recorded=run.recorded() if run is not None else None,
+                                 replacing=run is not None and run.overwrite)
+    if run is not None:
+        run.open()
+    if not present:
         print(f"no LeRobot dataset at {root}: recording {episodes} expert episodes there")
-        record_demos(root, env_id=env_id, episodes=episodes, noise=noise, seed=seed + 10_000, overwrite=True)
+        record_demos(root, env_id=env_id, episodes=episodes, noise=noise, seed=seed + 10_000)
+        if run is not None:
+            run.note_recording(root, settings)
     return root
+
+
+def robot_of(env_id: str) -> str:
+    """The ``robot_type`` the record recipe stores for ``env_id``."""
+    return "fetch" if "Fetch" in env_id else "point"
 
 
 def success_of(env, policy, episodes: int, max_steps: int) -> dict:
@@ -72,21 +98,22 @@ def success_of(env, policy, episodes: int, max_steps: int) -> dict:
 
 def main(argv=None, prog: str = "bc-fetchreach", defaults: dict | None = None) -> dict:
     cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
-    if cfg.demos < 0 or cfg.steps <= 0 or cfg.eval_episodes < 0:
-        raise SystemExit("--demos and --eval-episodes must be >= 0 and --steps > 0")
-    seed_everything(cfg.seed)
     out = Path(cfg.out_dir)
+    logs = ["bc-fetchreach"]
+    run = RunDir(out, recipe=recipe_name(prog), cfg=cfg,
+                 outputs=[*logs, "bc_loss.png", *([] if cfg.dataset else ["demos"])])
+    if cfg.demos > cfg.record_episodes:  # a dataset in use holds exactly --record-episodes episodes
+        raise SystemExit(f"--demos {cfg.demos}: the dataset holds only {cfg.record_episodes} episodes "
+                         "(--record-episodes); pass --demos <= that")
     root = ensure_dataset(cfg.dataset, out, episodes=cfg.record_episodes, noise=cfg.noise, env_id=cfg.env,
-                          seed=cfg.seed)
+                          seed=cfg.seed, run=run)
+    seed_everything(cfg.seed)  # after a recording (which seeds on its own): the same run with or without one
 
     from torchrl.record.loggers import CSVLogger
 
     from rlblocks.envs.goal_env import make_goal_env
     from rlblocks.imitation import load_lerobot, train_bc
 
-    available = len(load_lerobot(root, key_map=KEY_MAP).meta.episodes)
-    if cfg.demos > available:
-        raise SystemExit(f"--demos {cfg.demos}: {root} holds only {available} episodes")
     episodes = range(cfg.demos) if cfg.demos else None
     buffer = load_lerobot(root, key_map=KEY_MAP, episodes=episodes, device=cfg.device)
     data = buffer[:]
@@ -94,10 +121,20 @@ def main(argv=None, prog: str = "bc-fetchreach", defaults: dict | None = None) -
     n_demos = len(buffer.meta.episodes)
     print(f"{prog}: {n_demos} demonstrations, {len(buffer)} expert labels from {root}")
 
-    logger = CSVLogger(exp_name="bc-fetchreach", log_dir=str(out))
     optim = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
-    start, curve, done = time.perf_counter(), ([], []), 0
-    with tqdm(total=cfg.steps, desc=prog, unit="step") as bar:
+    curve, done = ([], []), 0
+    if cfg.resume:
+        meta = load_checkpoint(run.checkpoint, modules={"actor": actor}, optimizers={"optim": optim})
+        done, curve = meta["frames"], tuple(meta["extra"]["curve"])
+        run.truncate_csv(logs, meta["extra"]["csv_rows"])
+    logger = CSVLogger(exp_name="bc-fetchreach", log_dir=str(out))
+
+    def checkpoint() -> None:  # "frames" counts gradient steps here
+        save_checkpoint(run.checkpoint, modules={"actor": actor}, optimizers={"optim": optim}, frames=done,
+                        extra={"curve": curve, "csv_rows": run.csv_rows(logs)})
+
+    start = time.perf_counter()
+    with tqdm(total=cfg.steps, initial=min(done, cfg.steps), desc=prog, unit="step") as bar:
         while done < cfg.steps:  # train_bc in chunks of log_every steps: one logged point per chunk
             chunk = min(cfg.log_every, cfg.steps - done)
             m = train_bc(actor, buffer, steps=chunk, optimizer=optim, batch_size=cfg.batch_size, progress=False)
@@ -108,8 +145,12 @@ def main(argv=None, prog: str = "bc-fetchreach", defaults: dict | None = None) -
             logger.log_scalar("loss_bc", loss, step=done)
             bar.set_postfix(loss=f"{loss:.4f}")
             bar.update(chunk)
+            if len(curve[0]) % cfg.checkpoint_every == 0 and done < cfg.steps:
+                checkpoint()
+    checkpoint()
     seconds = time.perf_counter() - start
-    summary = {"demos": n_demos, "labels": len(buffer), "final_loss": curve[1][-1], "train_seconds": seconds}
+    summary = {"demos": n_demos, "labels": len(buffer), "final_loss": curve[1][-1] if curve[1] else float("nan"),
+               "train_seconds": seconds}
     if cfg.eval_episodes:
         env = make_goal_env(cfg.env, seed=cfg.seed + 1, device=cfg.device)
         summary.update(success_of(env, actor, cfg.eval_episodes, cfg.max_steps))

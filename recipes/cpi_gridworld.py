@@ -12,7 +12,7 @@ iterate through TorchRL's CSV logger and saves a PNG of the objective per iterat
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -21,8 +21,8 @@ from tqdm import tqdm
 from rlblocks.envs import gridworld
 from rlblocks.planning import policy_iteration
 from rlblocks.planning.cpi import compare_with_greedy, conservative_policy_iteration
-from rlblocks.recipes._config import parse_config
-from rlblocks.recipes.common import plot_learning_curve, seed_everything
+from rlblocks.recipes._config import flag, parse_config, valid_device
+from rlblocks.recipes.common import RunDir, plot_learning_curve, recipe_name, seed_everything
 
 LAYOUTS = {
     "small": ["S....", ".#.#.", ".#X#.", ".....", "X...G"],
@@ -32,20 +32,21 @@ LAYOUTS = {
 
 @dataclass
 class Config:
-    layout: str = field(default="small", metadata={"help": f"one of {sorted(LAYOUTS)}"})
-    slip: float = field(default=0.2, metadata={"help": "probability that a move is replaced by a random one"})
-    gamma: float = field(default=0.9, metadata={"help": "discount factor"})
-    step_reward: float = field(default=-0.01, metadata={"help": "reward of every move"})
-    restart: str = field(default="uniform", metadata={"help": "restart distribution nu: 'uniform' or 'start'"})
-    iterations: int = field(default=150, metadata={"help": "most improvement steps per method"})
-    tol: float = field(default=1e-4, metadata={"help": "stop when the policy advantage is below this (exact/noisy)"})
-    sample_tol: float = field(default=0.03, metadata={"help": "the paper's accuracy eps for sampled advantages"})
-    num_samples: int = field(default=500, metadata={"help": "states per Monte Carlo estimate (two per step)"})
-    noise: float = field(default=0.05, metadata={"help": "std of the noise added to A for the 'noisy' chooser"})
-    seed: int = field(default=0, metadata={"help": "seed of the noise and the rollouts"})
-    device: str = field(default="cpu", metadata={"help": "torch device"})
-    threads: int = field(default=1, metadata={"help": "torch intra-op threads (tiny tensors: more only add sync)"})
-    out_dir: str = field(default="outputs/cpi-gridworld", metadata={"help": "where the CSV log and PNG go"})
+    layout: str = flag("small", f"one of {sorted(LAYOUTS)}")
+    slip: float = flag(0.2, "probability that a move is replaced by a random one", range="[0, 1]")
+    gamma: float = flag(0.9, "discount factor", range="(0, 1)")
+    step_reward: float = flag(-0.01, "reward of every move", range="(-inf, inf)")
+    restart: str = flag("uniform", "restart distribution nu: 'uniform' or 'start'")
+    iterations: int = flag(150, "most improvement steps per method", range="[1, inf)")
+    tol: float = flag(1e-4, "stop when the policy advantage is below this (exact/noisy)", range="(0, inf)")
+    sample_tol: float = flag(0.03, "the paper's accuracy eps for sampled advantages", range="(0, inf)")
+    num_samples: int = flag(500, "states per Monte Carlo estimate (two per step)", range="[1, inf)")
+    noise: float = flag(0.05, "std of the noise added to A for the 'noisy' chooser", range="[0, inf)")
+    seed: int = flag(0, "seed of the noise and the rollouts", range="[0, inf)")
+    device: str = flag("cpu", "torch device", check=valid_device)
+    threads: int = flag(1, "torch intra-op threads (tiny tensors: more only add sync)", range="[1, inf)")
+    out_dir: str = flag("outputs/cpi-gridworld", "where the CSV log and PNG go")
+    overwrite: bool = flag(False, "replace the run in --out-dir (only the files this recipe writes)")
 
 
 def main(argv=None, prog: str = "cpi-gridworld", defaults: dict | None = None) -> dict:
@@ -54,6 +55,8 @@ def main(argv=None, prog: str = "cpi-gridworld", defaults: dict | None = None) -
         raise SystemExit(f"--layout must be one of {sorted(LAYOUTS)}; got {cfg.layout!r}")
     if cfg.restart not in ("uniform", "start"):
         raise SystemExit(f"--restart must be 'uniform' or 'start'; got {cfg.restart!r}")
+    RunDir(cfg.out_dir, recipe=recipe_name(prog), cfg=cfg, checkpoint=None,
+           outputs=["cpi-gridworld", "cpi_objective.png"]).open()
     seed_everything(cfg.seed)
     mdp = gridworld(LAYOUTS[cfg.layout], slip=cfg.slip, gamma=cfg.gamma, step_reward=cfg.step_reward,
                     dtype=torch.float64, device=cfg.device)

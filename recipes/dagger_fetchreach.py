@@ -14,40 +14,62 @@ curves. Without ``--dataset`` a dataset is recorded with the scripted expert int
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-from rlblocks.recipes._config import parse_config
+from rlblocks.recipes._config import flag, parse_config, registered_env, valid_device
 from rlblocks.recipes.bc_fetchreach import ensure_dataset, make_actor, success_of
-from rlblocks.recipes.common import seed_everything
+from rlblocks.recipes.common import RunDir, load_checkpoint, recipe_name, save_checkpoint, seed_everything
 from rlblocks.recipes.record import KEY_MAP
+
+
+def _betas(text: str) -> str:
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise ValueError(f"expected comma-separated numbers in [0, 1], got {text!r}") from None
+    if not all(0.0 <= v <= 1.0 for v in values):
+        raise ValueError(f"every beta must be in [0, 1], got {text!r}")
+    return text
+
+
+def _counts(text: str) -> str:
+    try:
+        values = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"expected comma-separated positive integers, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise ValueError(f"expected comma-separated positive integers, got {text!r}")
+    return text
 
 
 @dataclass
 class Config:
-    dataset: str = field(default="", metadata={"help": "LeRobot folder (default OUT_DIR/demos, recorded if missing)"})
-    record_episodes: int = field(default=20, metadata={"help": "episodes to record when the dataset is missing"})
-    noise: float = field(default=0.1, metadata={"help": "expert action noise when recording"})
-    env: str = field(default="FetchReach-v4", metadata={"help": "gymnasium-robotics id"})
-    demos: int = field(default=1, metadata={"help": "demonstrations DAgger starts from (0: none)"})
-    rounds: int = field(default=10, metadata={"help": "DAgger rounds"})
-    frames_per_round: int = field(default=10, metadata={"help": "steps collected and labelled per round"})
-    beta: str = field(default="0", metadata={"help": "comma-separated beta_i (expert's share; the last repeats)"})
-    train_steps: int = field(default=400, metadata={"help": "gradient steps per DAgger round (warm start)"})
-    bc_demos: str = field(default="1,2,4,8,12", metadata={"help": "comma-separated demo counts for the BC curve"})
-    bc_steps: int = field(default=1000, metadata={"help": "gradient steps of each BC fit (from scratch)"})
-    batch_size: int = field(default=128, metadata={"help": "frames per gradient step"})
-    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
-    hidden: int = field(default=256, metadata={"help": "width of the actor's two hidden layers"})
-    eval_episodes: int = field(default=100, metadata={"help": "evaluation episodes per point"})
-    max_steps: int = field(default=50, metadata={"help": "steps per evaluation episode"})
-    target: float = field(default=0.95, metadata={"help": "success rate whose label cost is reported"})
-    seed: int = field(default=0, metadata={"help": "random seed"})
-    device: str = field(default="cpu", metadata={"help": "torch device"})
-    out_dir: str = field(default="outputs/dagger-fetchreach", metadata={"help": "CSV log, PNG, recorded demos"})
+    dataset: str = flag("", "LeRobot folder (default OUT_DIR/demos, recorded if missing)")
+    record_episodes: int = flag(20, "episodes to record when the dataset is missing", range="[1, inf)")
+    noise: float = flag(0.1, "expert action noise when recording", range="[0, inf)")
+    env: str = flag("FetchReach-v4", "gymnasium-robotics id", check=registered_env)
+    demos: int = flag(1, "demonstrations DAgger starts from (0: none)", range="[0, inf)")
+    rounds: int = flag(10, "DAgger rounds", range="[0, inf)")
+    frames_per_round: int = flag(10, "steps collected and labelled per round", range="[1, inf)")
+    beta: str = flag("0", "comma-separated beta_i (expert's share; the last repeats)", check=_betas)
+    train_steps: int = flag(400, "gradient steps per DAgger round (warm start)", range="[1, inf)")
+    bc_demos: str = flag("1,2,4,8,12", "comma-separated demo counts for the BC curve", check=_counts)
+    bc_steps: int = flag(1000, "gradient steps of each BC fit (from scratch)", range="[1, inf)")
+    batch_size: int = flag(128, "frames per gradient step", range="[1, inf)")
+    lr: float = flag(1e-3, "Adam learning rate", range="(0, inf)")
+    hidden: int = flag(256, "width of the actor's two hidden layers", range="[1, inf)")
+    eval_episodes: int = flag(100, "evaluation episodes per point", range="[0, inf)")
+    max_steps: int = flag(50, "steps per evaluation episode", range="[1, inf)")
+    target: float = flag(0.95, "success rate whose label cost is reported", range="[0, 1]")
+    seed: int = flag(0, "random seed", range="[0, inf)")
+    device: str = flag("cpu", "torch device", check=valid_device, shapes_run=False)
+    out_dir: str = flag("outputs/dagger-fetchreach", "CSV log, checkpoint, PNG, recorded demos")
+    resume: bool = flag(False, "continue the run in --out-dir (finished BC fits and DAgger are kept; same settings)")
+    overwrite: bool = flag(False, "replace the run in --out-dir (only the files this recipe writes)")
 
 
 def _ints(text: str) -> list[int]:
@@ -90,13 +112,14 @@ def plot_success(curves: dict, path: Path, *, target: float, title: str) -> Path
 def main(argv=None, prog: str = "dagger-fetchreach", defaults: dict | None = None) -> dict:
     cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
     bc_counts, betas = _ints(cfg.bc_demos), [float(b) for b in cfg.beta.split(",")]
-    if cfg.demos < 0 or cfg.rounds < 0 or cfg.frames_per_round <= 0 or min(bc_counts, default=1) <= 0:
-        raise SystemExit("--demos, --rounds >= 0, --frames-per-round and every --bc-demos count > 0")
-    seed_everything(cfg.seed)
     out = Path(cfg.out_dir)
+    logs = ["dagger-fetchreach"]
+    run = RunDir(out, recipe=recipe_name(prog), cfg=cfg,
+                 outputs=[*logs, "success_vs_labels.png", *([] if cfg.dataset else ["demos"])])
     need = max([cfg.demos, *bc_counts])
     root = ensure_dataset(cfg.dataset, out, episodes=max(cfg.record_episodes, need), noise=cfg.noise,
-                          env_id=cfg.env, seed=cfg.seed)
+                          env_id=cfg.env, seed=cfg.seed, run=run)
+    seed_everything(cfg.seed)
 
     from torchrl.data import LazyTensorStorage, ReplayBuffer
     from torchrl.record.loggers import CSVLogger
@@ -107,40 +130,58 @@ def main(argv=None, prog: str = "dagger-fetchreach", defaults: dict | None = Non
     available = len(load_lerobot(root, key_map=KEY_MAP).meta.episodes)
     if need > available:
         raise SystemExit(f"--demos/--bc-demos ask for {need} episodes; {root} holds {available}")
+    # Checkpoints after each BC fit and after DAgger (whose rounds run inside one library call); each phase seeds
+    # torch and the env itself, so a resumed run redoes an unfinished phase exactly.
+    bc = {"demos": [], "labels": [], "success": []}
+    dg = None
+    if cfg.resume:
+        meta = load_checkpoint(run.checkpoint, modules={}, optimizers={})
+        bc, dg = meta["extra"]["bc"], meta["extra"]["dagger"]
+        run.truncate_csv(logs, meta["extra"]["csv_rows"])
     logger = CSVLogger(exp_name="dagger-fetchreach", log_dir=str(out))
+
+    def checkpoint() -> None:
+        save_checkpoint(run.checkpoint, modules={}, optimizers={}, frames=len(bc["demos"]),
+                        extra={"bc": bc, "dagger": dg, "csv_rows": run.csv_rows(logs)})
+
     env = make_goal_env(cfg.env, seed=cfg.seed + 1, device=cfg.device)
     obs_dim, act_dim = env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
     start = time.perf_counter()
 
     # BC: one fresh actor per demo count, trained on the first n demonstrations
-    bc = {"demos": [], "labels": [], "success": []}
-    for n in tqdm(bc_counts, desc=f"{prog} [bc]", unit="fit"):
+    for n in tqdm(bc_counts[len(bc["demos"]):], desc=f"{prog} [bc]", unit="fit"):
         torch.manual_seed(cfg.seed)
         buffer = load_lerobot(root, key_map=KEY_MAP, episodes=range(n), device=cfg.device)
         actor = make_actor(obs_dim, act_dim, cfg.hidden, cfg.device)
         train_bc(actor, buffer, steps=cfg.bc_steps, lr=cfg.lr, batch_size=cfg.batch_size, progress=False)
+        env.set_seed(cfg.seed + 1)  # every fit is scored on the same evaluation episodes
         score = success_of(env, actor, cfg.eval_episodes, cfg.max_steps)
         bc["demos"].append(n)
         bc["labels"].append(len(buffer))
         bc["success"].append(score["success_rate"])
         logger.log_scalar("bc/success_rate", score["success_rate"], step=len(buffer))
+        checkpoint()
 
     # DAgger: from cfg.demos demonstrations, rounds of expert-labelled learner rollouts
     torch.manual_seed(cfg.seed)
-    if cfg.demos:
-        first = len(load_lerobot(root, key_map=KEY_MAP, episodes=range(cfg.demos)))
-        capacity = first + cfg.rounds * cfg.frames_per_round
-        buffer = load_lerobot(root, key_map=KEY_MAP, episodes=range(cfg.demos), capacity=capacity, device=cfg.device)
-    else:
-        buffer = ReplayBuffer(storage=LazyTensorStorage(cfg.rounds * cfg.frames_per_round, device=cfg.device))
-    expert = fetch_reach_expert() if "Fetch" in cfg.env else pointmaze_expert(env)
-    actor = make_actor(obs_dim, act_dim, cfg.hidden, cfg.device)
-    m = dagger(env, actor, expert.to(cfg.device), buffer, rounds=cfg.rounds, beta=betas,
-               frames_per_round=cfg.frames_per_round, train_steps=cfg.train_steps, lr=cfg.lr,
-               batch_size=cfg.batch_size, eval_episodes=max(cfg.eval_episodes, 1), eval_max_steps=cfg.max_steps)
-    dg = {"round": m["round"].tolist(), "labels": m["labels"].tolist(), "success": m["success_rate"].tolist()}
-    for labels, success in zip(dg["labels"], dg["success"], strict=True):
-        logger.log_scalar("dagger/success_rate", success, step=labels)
+    env.set_seed(cfg.seed + 1)
+    if dg is None:  # (None: not finished before a resume)
+        if cfg.demos:
+            first = len(load_lerobot(root, key_map=KEY_MAP, episodes=range(cfg.demos)))
+            capacity = first + cfg.rounds * cfg.frames_per_round
+            buffer = load_lerobot(root, key_map=KEY_MAP, episodes=range(cfg.demos), capacity=capacity,
+                                  device=cfg.device)
+        else:
+            buffer = ReplayBuffer(storage=LazyTensorStorage(cfg.rounds * cfg.frames_per_round, device=cfg.device))
+        expert = fetch_reach_expert() if "Fetch" in cfg.env else pointmaze_expert(env)
+        actor = make_actor(obs_dim, act_dim, cfg.hidden, cfg.device)
+        m = dagger(env, actor, expert.to(cfg.device), buffer, rounds=cfg.rounds, beta=betas,
+                   frames_per_round=cfg.frames_per_round, train_steps=cfg.train_steps, lr=cfg.lr,
+                   batch_size=cfg.batch_size, eval_episodes=max(cfg.eval_episodes, 1), eval_max_steps=cfg.max_steps)
+        dg = {"round": m["round"].tolist(), "labels": m["labels"].tolist(), "success": m["success_rate"].tolist()}
+        for labels, success in zip(dg["labels"], dg["success"], strict=True):
+            logger.log_scalar("dagger/success_rate", success, step=labels)
+        checkpoint()
     env.close()
     seconds = time.perf_counter() - start
 
@@ -155,8 +196,9 @@ def main(argv=None, prog: str = "dagger-fetchreach", defaults: dict | None = Non
     print(f"{prog} ({seconds:.0f} s): labels -> success")
     print("  BC     " + ", ".join(f"{n}: {s:.2f}" for n, s in zip(bc["labels"], bc["success"], strict=True)))
     print("  DAgger " + ", ".join(f"{n}: {s:.2f}" for n, s in zip(dg["labels"], dg["success"], strict=True)))
-    print(f"  labels to {cfg.target:.0%}: BC {summary['bc_labels_to_target']}, "
-          f"DAgger {summary['dagger_labels_to_target']}; saved {png}")
+    bc_to, dg_to = (summary[k] if summary[k] is not None else "not reached"
+                    for k in ("bc_labels_to_target", "dagger_labels_to_target"))
+    print(f"  labels to {cfg.target:.0%}: BC {bc_to}, DAgger {dg_to}; saved {png}")
     return summary
 
 

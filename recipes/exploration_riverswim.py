@@ -12,7 +12,7 @@ of the regret curves (mean +- one standard deviation over runs).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -20,29 +20,31 @@ import torch
 from rlblocks.envs import river_swim
 from rlblocks.planning.optimism import PSRL, UCRL2, EpsilonGreedyQLearning
 from rlblocks.planning.regret import run_episodic
-from rlblocks.recipes._config import parse_config
+from rlblocks.recipes._config import flag, parse_config, valid_device
+from rlblocks.recipes.common import RunDir, recipe_name
 
 LABELS = {"psrl": "PSRL", "ucrl2": "UCRL2", "qlearning": "eps-greedy Q-learning"}
 
 
 @dataclass
 class Config:
-    algorithms: str = field(default="psrl,ucrl2,qlearning", metadata={"help": "comma-separated subset"})
-    states: int = field(default=6, metadata={"help": "RiverSwim chain length"})
-    horizon: int = field(default=20, metadata={"help": "steps per episode (H)"})
-    episodes: int = field(default=5000, metadata={"help": "episodes per run (steps = episodes x horizon)"})
-    runs: int = field(default=10, metadata={"help": "independent seeds, batched"})
-    seed: int = field(default=0, metadata={"help": "seed of the sampler (runs differ through their random draws)"})
-    ucrl2_bound: str = field(default="tight", metadata={"help": "UCRL2 radii: 'simplified' (eqs. 3-4) or 'tight'"})
-    delta: float = field(default=0.05, metadata={"help": "UCRL2 confidence parameter"})
-    transition_prior: float = field(default=1.0, metadata={"help": "PSRL Dirichlet concentration per next state"})
-    epsilon: float = field(default=0.1, metadata={"help": "Q-learning exploration rate"})
-    lr: float = field(default=0.1, metadata={"help": "Q-learning step size"})
-    gamma: float = field(default=0.99, metadata={"help": "Q-learning discount"})
-    backend: str = field(default="direct", metadata={"help": "'direct' (fast sampler) or 'env' (TabularMDPEnv)"})
-    log_every: int = field(default=50, metadata={"help": "episodes between CSV log points"})
-    device: str = field(default="cpu", metadata={"help": "torch device"})
-    out_dir: str = field(default="outputs/exploration-riverswim", metadata={"help": "where the CSV log and PNG go"})
+    algorithms: str = flag("psrl,ucrl2,qlearning", "comma-separated subset")
+    states: int = flag(6, "RiverSwim chain length", range="[2, inf)")
+    horizon: int = flag(20, "steps per episode (H)", range="[1, inf)")
+    episodes: int = flag(5000, "episodes per run (steps = episodes x horizon)", range="[1, inf)")
+    runs: int = flag(10, "independent seeds, batched", range="[1, inf)")
+    seed: int = flag(0, "seed of the sampler (runs differ through their random draws)", range="[0, inf)")
+    ucrl2_bound: str = flag("tight", "UCRL2 radii: 'simplified' (eqs. 3-4) or 'tight'", choices=("simplified", "tight"))
+    delta: float = flag(0.05, "UCRL2 confidence parameter", range="(0, 1)")
+    transition_prior: float = flag(1.0, "PSRL Dirichlet concentration per next state", range="(0, inf)")
+    epsilon: float = flag(0.1, "Q-learning exploration rate", range="[0, 1]")
+    lr: float = flag(0.1, "Q-learning step size", range="(0, 1]")
+    gamma: float = flag(0.99, "Q-learning discount", range="(0, 1]")
+    backend: str = flag("direct", "'direct' (fast sampler) or 'env' (TabularMDPEnv)", choices=("direct", "env"))
+    log_every: int = flag(50, "episodes between CSV log points", range="[1, inf)")
+    device: str = flag("cpu", "torch device", check=valid_device)
+    out_dir: str = flag("outputs/exploration-riverswim", "where the CSV log and PNG go")
+    overwrite: bool = flag(False, "replace the run in --out-dir (only the files this recipe writes)")
 
 
 def make_learner(name: str, cfg: Config):
@@ -90,6 +92,8 @@ def main(argv=None, prog: str = "exploration-riverswim", defaults: dict | None =
     for n in names:
         if n not in LABELS:
             raise SystemExit(f"--algorithms takes psrl, ucrl2, qlearning; got {n!r}")
+    RunDir(cfg.out_dir, recipe=recipe_name(prog), cfg=cfg, checkpoint=None,
+           outputs=["exploration-riverswim", "riverswim_regret.png"]).open()
     mdp = river_swim(cfg.states, dtype=torch.float64, device=cfg.device)
     print(f"RiverSwim S={cfg.states}, H={cfg.horizon}, {cfg.episodes} episodes ({cfg.episodes * cfg.horizon} steps) "
           f"x {cfg.runs} runs, backend={cfg.backend}")

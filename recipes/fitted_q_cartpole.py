@@ -14,18 +14,22 @@ included), a learning-curve PNG.
 
 from __future__ import annotations
 
+import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-from rlblocks.recipes._config import parse_config
+from rlblocks.recipes._config import flag, parse_config, registered_env, valid_device
 from rlblocks.recipes.common import (
+    RunDir,
     load_checkpoint,
     make_collector,
     plot_learning_curve,
+    recipe_name,
+    reseed_collector,
     save_checkpoint,
     seed_everything,
 )
@@ -35,32 +39,33 @@ LOSSES = ("fitted-q", "torchrl-dqn")
 
 @dataclass
 class Config:
-    env: str = field(default="CartPole-v1", metadata={"help": "Gymnasium id (discrete actions)"})
-    loss: str = field(default="fitted-q", metadata={"help": f"one of {LOSSES}"})
-    total_frames: int = field(default=100_000, metadata={"help": "environment steps in all"})
-    frames_per_batch: int = field(default=10, metadata={"help": "steps per collected batch (all workers)"})
-    learning_starts: int = field(default=5_000, metadata={"help": "frames collected before the first update"})
-    buffer_size: int = field(default=50_000, metadata={"help": "replay buffer capacity (transitions)"})
-    batch_size: int = field(default=128, metadata={"help": "transitions per gradient step"})
-    updates_per_batch: int = field(default=2, metadata={"help": "gradient steps per collected batch"})
-    lr: float = field(default=5e-4, metadata={"help": "Adam learning rate"})
-    gamma: float = field(default=0.99, metadata={"help": "discount"})
-    loss_function: str = field(default="l2", metadata={"help": "l2, l1 or smooth_l1 (Huber)"})
-    target_update: int = field(default=250, metadata={"help": "gradient steps between hard target updates"})
-    tau: float = field(default=0.0, metadata={"help": "> 0: soft target updates with this rate instead"})
-    eps_start: float = field(default=1.0, metadata={"help": "initial exploration rate"})
-    eps_end: float = field(default=0.05, metadata={"help": "final exploration rate"})
-    eps_frames: int = field(default=25_000, metadata={"help": "frames over which epsilon anneals linearly"})
-    hidden: int = field(default=128, metadata={"help": "width of the two hidden layers"})
-    max_grad_norm: float = field(default=10.0, metadata={"help": "gradient clipping of Adam steps"})
-    workers: int = field(default=1, metadata={"help": "collector processes (MultiSyncCollector when > 1)"})
-    seed: int = field(default=0, metadata={"help": "random seed"})
-    device: str = field(default="cpu", metadata={"help": "torch device"})
-    eval_episodes: int = field(default=5, metadata={"help": "greedy episodes at the end"})
-    log_every: int = field(default=100, metadata={"help": "batches between loss log lines"})
-    out_dir: str = field(default="outputs/fitted-q-cartpole", metadata={"help": "CSV log, checkpoint, PNG"})
-    checkpoint_every: int = field(default=1000, metadata={"help": "batches between checkpoints"})
-    resume: bool = field(default=False, metadata={"help": "continue from out_dir/checkpoint.pt"})
+    env: str = flag("CartPole-v1", "Gymnasium id (discrete actions)", check=registered_env)
+    loss: str = flag("fitted-q", f"one of {LOSSES}")
+    total_frames: int = flag(100_000, "environment steps in all", range="[1, inf)", shapes_run=False)
+    frames_per_batch: int = flag(10, "steps per collected batch (all workers)", range="[1, inf)")
+    learning_starts: int = flag(5_000, "frames collected before the first update", range="[0, inf)")
+    buffer_size: int = flag(50_000, "replay buffer capacity (transitions)", range="[1, inf)")
+    batch_size: int = flag(128, "transitions per gradient step", range="[1, inf)")
+    updates_per_batch: int = flag(2, "gradient steps per collected batch", range="[1, inf)")
+    lr: float = flag(5e-4, "Adam learning rate", range="(0, inf)")
+    gamma: float = flag(0.99, "discount", range="(0, 1]")
+    loss_function: str = flag("l2", "l2, l1 or smooth_l1 (Huber)", choices=("l2", "l1", "smooth_l1"))
+    target_update: int = flag(250, "gradient steps between hard target updates", range="[1, inf)")
+    tau: float = flag(0.0, "> 0: soft target updates with this rate instead", range="[0, 1]")
+    eps_start: float = flag(1.0, "initial exploration rate", range="[0, 1]")
+    eps_end: float = flag(0.05, "final exploration rate", range="[0, 1]")
+    eps_frames: int = flag(25_000, "frames over which epsilon anneals linearly", range="[0, inf)")
+    hidden: int = flag(128, "width of the two hidden layers", range="[1, inf)")
+    max_grad_norm: float = flag(10.0, "gradient clipping of Adam steps", range="(0, inf)")
+    workers: int = flag(1, "collector processes (MultiSyncCollector when > 1)", range="[1, inf)")
+    seed: int = flag(0, "random seed", range="[0, inf)")
+    device: str = flag("cpu", "torch device", check=valid_device, shapes_run=False)
+    eval_episodes: int = flag(5, "greedy episodes at the end", range="[0, inf)", shapes_run=False)
+    log_every: int = flag(100, "batches between loss log lines", range="[1, inf)")
+    out_dir: str = flag("outputs/fitted-q-cartpole", "CSV log, checkpoint, PNG")
+    checkpoint_every: int = flag(1000, "batches between checkpoints", range="[1, inf)")
+    resume: bool = flag(False, "continue the run in --out-dir from its checkpoint (same settings)")
+    overwrite: bool = flag(False, "replace the run in --out-dir (only the files this recipe writes)")
 
 
 def make_env(name: str, device: str = "cpu"):
@@ -134,6 +139,8 @@ def main(argv=None, prog: str = "fitted-q-cartpole", defaults: dict | None = Non
     from torchrl.record.loggers import CSVLogger
 
     out = Path(cfg.out_dir)
+    logs = [cfg.loss]
+    run = RunDir(out, recipe=recipe_name(prog), cfg=cfg, outputs=[*logs, "learning_curve.png", "replay_buffer"])
     env = make_env(cfg.env, cfg.device)
     env.set_seed(cfg.seed)
     actor, policy, greedy = make_agent(cfg, env)
@@ -141,18 +148,31 @@ def main(argv=None, prog: str = "fitted-q-cartpole", defaults: dict | None = Non
     optim = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
     rb = ReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size), batch_size=cfg.batch_size)
     modules, optims = {"loss": loss, "exploration": greedy}, {"optim": optim}
-    frames, curve, ckpt = 0, ([], []), out / "checkpoint.pt"
+    frames, curve = 0, ([], [])
+    run.open()
+    buffers = out / "replay_buffer"  # one dump per checkpoint, named by its frame count
     if cfg.resume:
-        meta = load_checkpoint(ckpt, modules=modules, optimizers=optims)
+        meta = load_checkpoint(run.checkpoint, modules=modules, optimizers=optims)
         frames, curve = meta["frames"], tuple(meta["extra"].get("curve", ([], [])))
         updater.load_state_dict(meta["extra"].get("updater", {}))
-        if (out / "replay_buffer").exists():
-            rb.loads(out / "replay_buffer")
+        if meta["extra"].get("replay_buffer"):
+            rb.loads(buffers / meta["extra"]["replay_buffer"])
+        run.truncate_csv(logs, meta["extra"].get("csv_rows", {}))
 
     def checkpoint() -> None:
-        rb.dumps(out / "replay_buffer")
-        save_checkpoint(ckpt, modules=modules, optimizers=optims, frames=frames,
-                        extra={"curve": curve, "updater": updater.state_dict()})
+        # the buffer goes to a new folder first and the checkpoint names it: a kill at any point leaves a
+        # checkpoint and the buffer it names; older dumps are removed once the checkpoint is in place
+        name = f"frames-{frames}"
+        if (buffers / name).exists():
+            shutil.rmtree(buffers / name)
+        (buffers / name).mkdir(parents=True)
+        rb.dumps(buffers / name)
+        save_checkpoint(run.checkpoint, modules=modules, optimizers=optims, frames=frames,
+                        extra={"curve": curve, "updater": updater.state_dict(), "replay_buffer": name,
+                               "csv_rows": run.csv_rows(logs)})
+        for old in buffers.iterdir():
+            if old.name != name:
+                shutil.rmtree(old)
 
     remaining = max(cfg.total_frames - frames, 0)
     remaining -= remaining % cfg.frames_per_batch
@@ -165,7 +185,7 @@ def main(argv=None, prog: str = "fitted-q-cartpole", defaults: dict | None = Non
         )
         collector.reset()  # the first observation comes from the seeded env (set_seed does not re-reset)
         bar = tqdm(total=cfg.total_frames, initial=frames, desc=f"{prog} [{cfg.loss}]", unit="frames")
-        for batch_idx, batch in enumerate(collector):
+        for batch in collector:
             batch = batch.reshape(-1)
             rb.extend(batch.cpu())
             frames += batch.numel()
@@ -178,13 +198,14 @@ def main(argv=None, prog: str = "fitted-q-cartpole", defaults: dict | None = Non
                 curve[1].append(ret)
                 logger.log_scalar("train_return", ret, step=frames)
                 bar.set_postfix(ret=f"{ret:.1f}", eps=f"{float(greedy.eps):.2f}")
-            if metrics and batch_idx % cfg.log_every == 0:
+            if metrics and (frames // cfg.frames_per_batch - 1) % cfg.log_every == 0:
                 for key, value in {**metrics, "epsilon": float(greedy.eps)}.items():
                     logger.log_scalar(key, value, step=frames)
             bar.update(batch.numel())
             collector.update_policy_weights_()
-            if (batch_idx + 1) % cfg.checkpoint_every == 0:
+            if (frames // cfg.frames_per_batch) % cfg.checkpoint_every == 0 and frames < cfg.total_frames:
                 checkpoint()
+                reseed_collector(collector, cfg.seed + frames)  # as a resumed run starts (see policy_gradient)
         bar.close()
         collector.shutdown()
         checkpoint()

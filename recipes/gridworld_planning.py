@@ -9,7 +9,7 @@ logger, and saves a PNG of the optimal value map with the greedy policy as arrow
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -17,7 +17,8 @@ import torch
 from rlblocks.envs import gridworld
 from rlblocks.envs.gridworld_plot import plot_gridworld
 from rlblocks.planning import policy_evaluation, policy_iteration, value_iteration
-from rlblocks.recipes._config import parse_config
+from rlblocks.recipes._config import flag, parse_config, valid_device
+from rlblocks.recipes.common import RunDir, recipe_name
 
 FOUR_ROOMS = [
     "S....#.....",
@@ -36,14 +37,15 @@ FOUR_ROOMS = [
 
 @dataclass
 class Config:
-    layout: str = field(default="four-rooms", metadata={"help": "'four-rooms' or 'open' (see --size)"})
-    size: int = field(default=10, metadata={"help": "side of the 'open' layout"})
-    slip: float = field(default=0.2, metadata={"help": "probability that a move is replaced by a random one"})
-    gamma: float = field(default=0.99, metadata={"help": "discount factor"})
-    tol: float = field(default=1e-8, metadata={"help": "stopping threshold of VI (sup norm) / iterative PE"})
-    sparse: bool = field(default=False, metadata={"help": "store P as a torch sparse tensor"})
-    device: str = field(default="cpu", metadata={"help": "torch device"})
-    out_dir: str = field(default="outputs/gridworld-planning", metadata={"help": "where the CSV log and PNG go"})
+    layout: str = flag("four-rooms", "'four-rooms' or 'open' (see --size)")
+    size: int = flag(10, "side of the 'open' layout", range="[2, inf)")
+    slip: float = flag(0.2, "probability that a move is replaced by a random one", range="[0, 1]")
+    gamma: float = flag(0.99, "discount factor", range="(0, 1)")
+    tol: float = flag(1e-8, "stopping threshold of VI (sup norm) / iterative PE", range="(0, inf)")
+    sparse: bool = flag(False, "store P as a torch sparse tensor")
+    device: str = flag("cpu", "torch device", check=valid_device)
+    out_dir: str = flag("outputs/gridworld-planning", "where the CSV log and PNG go")
+    overwrite: bool = flag(False, "replace the run in --out-dir (only the files this recipe writes)")
 
 
 def main(argv=None, prog: str = "gridworld-planning", defaults: dict | None = None) -> dict:
@@ -58,6 +60,8 @@ def main(argv=None, prog: str = "gridworld-planning", defaults: dict | None = No
         layout, height=cfg.size, width=cfg.size, slip=cfg.slip, gamma=cfg.gamma,
         sparse=cfg.sparse, dtype=torch.float64, device=cfg.device,
     )
+    RunDir(cfg.out_dir, recipe=recipe_name(prog), cfg=cfg, checkpoint=None,
+           outputs=["gridworld-planning", "gridworld_values.png"]).open()
     print(f"{mdp}: {mdp.num_states} states, slip {cfg.slip}, gamma {cfg.gamma}")
 
     from torchrl.record.loggers import CSVLogger

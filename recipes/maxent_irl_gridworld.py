@@ -15,28 +15,29 @@ reward (averaged over actions), expert and learner state occupancy.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-from rlblocks.recipes._config import parse_config
-from rlblocks.recipes.common import seed_everything
+from rlblocks.recipes._config import flag, parse_config
+from rlblocks.recipes.common import RunDir, recipe_name, seed_everything
 
 CLIFF = [".......", ".......", ".......", "SXXXXXG"]
 
 
 @dataclass
 class Config:
-    demos: int = field(default=0, metadata={"help": "sampled expert episodes (0: the exact expert occupancy)"})
-    tau_expert: float = field(default=0.02, metadata={"help": "the expert's soft-optimality temperature"})
-    slip: float = field(default=0.1, metadata={"help": "probability a move is replaced by a random one"})
-    gamma: float = field(default=0.9, metadata={"help": "discount"})
-    iterations: int = field(default=1000, metadata={"help": "most IRL gradient steps"})
-    tol: float = field(default=1e-4, metadata={"help": "stop once the L-inf feature-expectation gap is below"})
-    seed: int = field(default=0, metadata={"help": "random seed (demonstration sampling)"})
-    out_dir: str = field(default="outputs/maxent-irl-gridworld", metadata={"help": "CSV log and PNG"})
+    demos: int = flag(0, "sampled expert episodes (0: the exact expert occupancy)", range="[0, inf)")
+    tau_expert: float = flag(0.02, "the expert's soft-optimality temperature", range="(0, inf)")
+    slip: float = flag(0.1, "probability a move is replaced by a random one", range="[0, 1]")
+    gamma: float = flag(0.9, "discount", range="(0, 1)")
+    iterations: int = flag(1000, "most IRL gradient steps", range="[1, inf)")
+    tol: float = flag(1e-4, "stop once the L-inf feature-expectation gap is below", range="[0, inf)")
+    seed: int = flag(0, "random seed (demonstration sampling)", range="[0, inf)")
+    out_dir: str = flag("outputs/maxent-irl-gridworld", "CSV log and PNG")
+    overwrite: bool = flag(False, "replace the run in --out-dir (only the files this recipe writes)")
 
 
 def sample_demos(mdp, policy, episodes: int, seed: int):
@@ -113,6 +114,8 @@ def main(argv=None, prog: str = "maxent-irl-gridworld", defaults: dict | None = 
     cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
     if cfg.demos < 0 or cfg.iterations <= 0:
         raise SystemExit("--demos must be >= 0 and --iterations > 0")
+    RunDir(cfg.out_dir, recipe=recipe_name(prog), cfg=cfg, checkpoint=None,
+           outputs=["maxent-irl-gridworld", "maxent_irl_rewards.png"]).open()
     seed_everything(cfg.seed)
     from torchrl.record.loggers import CSVLogger
 

@@ -21,14 +21,22 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-from rlblocks.recipes._config import parse_config
-from rlblocks.recipes.common import make_collector, seed_everything
+from rlblocks.recipes._config import flag, parse_config
+from rlblocks.recipes.common import (
+    RunDir,
+    find_dataset,
+    load_checkpoint,
+    make_collector,
+    recipe_name,
+    save_checkpoint,
+    seed_everything,
+)
 from rlblocks.recipes.record import KEY_MAP
 
 ENV_ID = "PointMaze_UMaze-v3"
@@ -37,32 +45,35 @@ UMAZE = [[1, 1, 1, 1, 1], [1, 0, 0, 0, 1], [1, 1, 1, 0, 1], [1, 0, 0, 0, 1], [1,
 
 @dataclass
 class Config:
-    dataset: str = field(default="", metadata={"help": "LeRobot folder (default OUT_DIR/demos, recorded if missing)"})
-    record_episodes: int = field(default=20, metadata={"help": "expert episodes to record when it is missing"})
-    noise: float = field(default=0.1, metadata={"help": "std of the expert's action noise when recording"})
-    start: str = field(default="1,1", metadata={"help": "start cell 'row,col' of the U-maze map"})
-    goal: str = field(default="3,3", metadata={"help": "goal cell 'row,col' of the U-maze map"})
-    max_steps: int = field(default=150, metadata={"help": "steps per episode"})
-    iterations: int = field(default=40, metadata={"help": "reward updates (outer loop)"})
-    policy_steps: int = field(default=2, metadata={"help": "PPO batches per reward update (inner loop)"})
-    episodes_per_batch: int = field(default=4, metadata={"help": "whole episodes per collected batch"})
-    reward_rule: str = field(default="gradient", metadata={"help": "reward step: 'adam' or 'gradient' (projected)"})
-    reward_lr: float = field(default=0.05, metadata={"help": "step size of the reward weights"})
-    reward_l2: float = field(default=0.0, metadata={"help": "L2 penalty on the reward weights (weight decay)"})
-    reward_max_norm: float = field(default=0.0, metadata={"help": "radius of the reward-weight ball (0: none)"})
-    keep_best: bool = field(default=True, metadata={"help": "return the iterate with the smallest feature gap"})
-    bc_steps: int = field(default=2000, metadata={"help": "BC warm start of the actor on the demos (0: none)"})
-    bc_lr: float = field(default=3e-3, metadata={"help": "Adam learning rate of the BC warm start"})
-    rbf_grid: int = field(default=7, metadata={"help": "RBF centres per axis over the maze's free area"})
-    gamma: float = field(default=0.99, metadata={"help": "discount (feature expectations and PPO)"})
-    lr: float = field(default=3e-4, metadata={"help": "PPO Adam learning rate"})
-    epochs: int = field(default=5, metadata={"help": "PPO epochs per batch"})
-    minibatch_size: int = field(default=100, metadata={"help": "PPO minibatch size"})
-    entropy_coeff: float = field(default=1e-3, metadata={"help": "PPO entropy bonus (the MaxEnt policy's entropy)"})
-    hidden: int = field(default=64, metadata={"help": "width of the actor's and critic's two hidden layers"})
-    eval_episodes: int = field(default=20, metadata={"help": "deterministic evaluation episodes (IRL policy, expert)"})
-    seed: int = field(default=0, metadata={"help": "random seed"})
-    out_dir: str = field(default="outputs/maxent-irl-pointmaze", metadata={"help": "CSV log, PNG, recorded demos"})
+    dataset: str = flag("", "LeRobot folder (default OUT_DIR/demos, recorded if missing)")
+    record_episodes: int = flag(20, "expert episodes to record when it is missing", range="[1, inf)")
+    noise: float = flag(0.1, "std of the expert's action noise when recording", range="[0, inf)")
+    start: str = flag("1,1", "start cell 'row,col' of the U-maze map")
+    goal: str = flag("3,3", "goal cell 'row,col' of the U-maze map")
+    max_steps: int = flag(150, "steps per episode", range="[1, inf)")
+    iterations: int = flag(40, "reward updates (outer loop)", range="[1, inf)")
+    policy_steps: int = flag(2, "PPO batches per reward update (inner loop)", range="[1, inf)")
+    episodes_per_batch: int = flag(4, "whole episodes per collected batch", range="[1, inf)")
+    reward_rule: str = flag("gradient", "reward step: 'adam' or 'gradient' (projected)", choices=("adam", "gradient"))
+    reward_lr: float = flag(0.05, "step size of the reward weights", range="(0, inf)")
+    reward_l2: float = flag(0.0, "L2 penalty on the reward weights (weight decay)", range="[0, inf)")
+    reward_max_norm: float = flag(0.0, "radius of the reward-weight ball (0: none)", range="[0, inf)")
+    keep_best: bool = flag(True, "return the iterate with the smallest feature gap")
+    bc_steps: int = flag(2000, "BC warm start of the actor on the demos (0: none)", range="[0, inf)")
+    bc_lr: float = flag(3e-3, "Adam learning rate of the BC warm start", range="(0, inf)")
+    rbf_grid: int = flag(7, "RBF centres per axis over the maze's free area", range="[1, inf)")
+    gamma: float = flag(0.99, "discount (feature expectations and PPO)", range="(0, 1]")
+    lr: float = flag(3e-4, "PPO Adam learning rate", range="(0, inf)")
+    epochs: int = flag(5, "PPO epochs per batch", range="[1, inf)")
+    minibatch_size: int = flag(100, "PPO minibatch size", range="[1, inf)")
+    entropy_coeff: float = flag(1e-3, "PPO entropy bonus (the MaxEnt policy's entropy)", range="[0, inf)")
+    hidden: int = flag(64, "width of the actor's and critic's two hidden layers", range="[1, inf)")
+    eval_episodes: int = flag(20, "deterministic evaluation episodes (IRL policy, expert)", range="[0, inf)",
+        shapes_run=False)
+    seed: int = flag(0, "random seed", range="[0, inf)")
+    out_dir: str = flag("outputs/maxent-irl-pointmaze", "CSV log, checkpoint, PNG, recorded demos")
+    resume: bool = flag(False, "continue the run in --out-dir after its BC warm start or its IRL loop (same settings)")
+    overwrite: bool = flag(False, "replace the run in --out-dir (only the files this recipe writes)")
 
 
 def maze_map(start: str, goal: str) -> list:
@@ -103,10 +114,19 @@ def make_actor_critic(obs_dim: int, act_dim: int, hidden: int):
     return actor, critic
 
 
-def ensure_demos(cfg: Config, out: Path) -> Path:
-    root = Path(cfg.dataset) if cfg.dataset else out / "demos"
-    if (root / "meta" / "info.json").is_file():
-        return root
+def find_demos(cfg: Config, out: Path, recorded: dict | None = None, replacing: bool = False) -> tuple[Path, bool]:
+    """Where the demonstrations are and whether they are there already; reads only (see
+    ``common.find_dataset``: the same checks, with the recording's maze, horizon, noise and seed)."""
+    return find_dataset(cfg.dataset, out, episodes=cfg.record_episodes, settings=_recording(cfg), robot_type="point",
+                        recorded=recorded, replacing=replacing)
+
+
+def _recording(cfg: Config) -> dict:
+    return {"start": cfg.start, "goal": cfg.goal, "max_steps": cfg.max_steps, "noise": cfg.noise, "seed": cfg.seed}
+
+
+def record_expert(cfg: Config, root: Path) -> Path:
+    """Record ``--record-episodes`` noisy expert episodes into ``root`` (a missing or empty folder)."""
     from tensordict.nn import TensorDictSequential
     from torchrl.modules import AdditiveGaussianModule
 
@@ -119,7 +139,7 @@ def ensure_demos(cfg: Config, out: Path) -> Path:
         policy = TensorDictSequential(policy, AdditiveGaussianModule(env.action_spec, sigma_init=cfg.noise,
                                                                      sigma_end=cfg.noise))
     record(env, policy, root, cfg.record_episodes, task="reach the goal", frames_per_batch=cfg.max_steps,
-           robot_type="point", overwrite=True)
+           robot_type="point")
     env.close()
     return root
 
@@ -172,12 +192,19 @@ def plot(reward, cfg: Config, metrics, path: Path, title: str) -> Path:
 
 def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = None) -> dict:
     cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
-    if min(cfg.iterations, cfg.policy_steps, cfg.episodes_per_batch, cfg.max_steps) <= 0 or cfg.eval_episodes < 0:
-        raise SystemExit("--iterations, --policy-steps, --episodes-per-batch, --max-steps must be > 0")
-    seed_everything(cfg.seed)
+    maze_map(cfg.start, cfg.goal)  # a bad cell stops here, before anything is written
     out = Path(cfg.out_dir)
-    root = ensure_demos(cfg, out)
+    logs = ["maxent-irl-pointmaze"]
+    run = RunDir(out, recipe=recipe_name(prog), cfg=cfg,
+                 outputs=[*logs, "maxent_irl_pointmaze.png", *([] if cfg.dataset else ["demos"])])
+    root, present = find_demos(cfg, out, run.recorded(), replacing=run.overwrite)
+    run.open()
+    if not present:
+        record_expert(cfg, root)
+        run.note_recording(root, _recording(cfg))
+    seed_everything(cfg.seed)
 
+    from tensordict import TensorDict
     from torchrl.objectives import ValueEstimators
     from torchrl.record.loggers import CSVLogger
 
@@ -195,7 +222,21 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
                                       cfg.hidden)
     with torch.no_grad():
         actor(env.reset()), critic(env.reset())
-    if cfg.bc_steps:
+    # Checkpoints after the BC warm start and after the IRL loop (one library call): --resume skips what finished
+    # and redoes the IRL loop from the warm start if it was cut.
+    last_actor = copy.deepcopy(actor)
+    modules = {"actor": actor, "critic": critic, "reward": reward, "last_actor": last_actor}
+    state = {"phase": None}
+    if cfg.resume:
+        state = load_checkpoint(run.checkpoint, modules=modules, optimizers={})["extra"]
+        run.truncate_csv(logs, state["csv_rows"])
+    bc_success = state.get("bc_success")
+
+    def checkpoint(phase: str, **extra) -> None:
+        save_checkpoint(run.checkpoint, modules=modules, optimizers={}, frames=0,
+                        extra={"phase": phase, "bc_success": bc_success, "csv_rows": run.csv_rows(logs), **extra})
+
+    if cfg.bc_steps and state["phase"] is None:
         from rlblocks.imitation import train_bc
 
         train_bc(actor, demos, steps=cfg.bc_steps, batch_size=256, lr=cfg.bc_lr, progress=False)
@@ -205,6 +246,8 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
             bc_success = ev["success"].float().mean().item()
             eval_env.close()
             print(f"{prog}: BC warm start ({cfg.bc_steps} steps): success {bc_success:.0%}")
+    if state["phase"] is None:
+        checkpoint("bc")
     loss = PPOLoss(actor, critic, entropy_coeff=cfg.entropy_coeff, functional=False)
     loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=0.95)
     update = ppo_update(loss, torch.optim.Adam(loss.parameters(), lr=cfg.lr), epochs=cfg.epochs,
@@ -214,8 +257,6 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
                                reset_at_each_iter=True)  # whole episodes from a reset (see maxent_irl_continuous)
     logger = CSVLogger(exp_name="maxent-irl-pointmaze", log_dir=str(out))
     bar = tqdm(total=cfg.iterations, desc=prog, unit="it")
-
-    last_actor = copy.deepcopy(actor)
 
     def log(i, m):
         for key, value in m.items():
@@ -227,11 +268,16 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
 
     print(f"{prog}: {n_demos} demonstrations ({len(demos)} frames) from {root}")
     start = time.perf_counter()
-    metrics = maxent_irl_continuous(collector, reward, demos, update, gamma=cfg.gamma, iterations=cfg.iterations,
-                                    policy_steps=cfg.policy_steps, lr=cfg.reward_lr, reward_rule=cfg.reward_rule,
-                                    weight_decay=cfg.reward_l2, max_norm=cfg.reward_max_norm or None,
-                                    keep_best=actor if cfg.keep_best else None,
-                                    true_reward_key=("next", "true_reward"), callback=log)
+    if state["phase"] == "irl":
+        metrics = TensorDict(state["metrics"], batch_size=[cfg.iterations])
+    else:
+        metrics = maxent_irl_continuous(collector, reward, demos, update, gamma=cfg.gamma,
+                                        iterations=cfg.iterations, policy_steps=cfg.policy_steps, lr=cfg.reward_lr,
+                                        reward_rule=cfg.reward_rule, weight_decay=cfg.reward_l2,
+                                        max_norm=cfg.reward_max_norm or None,
+                                        keep_best=actor if cfg.keep_best else None,
+                                        true_reward_key=("next", "true_reward"), callback=log)
+        checkpoint("irl", metrics=metrics.to_dict())
     seconds = time.perf_counter() - start
     bar.close()
     collector.shutdown()
@@ -251,7 +297,7 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
                "reward_peak_to_goal": float((peak - xy[0]).norm()),
                "expert_learned_return": float(metrics["expert_learned_return"][-1]),
                "policy_learned_return": float(metrics["policy_learned_return"][-1])}
-    if cfg.bc_steps and cfg.eval_episodes:
+    if bc_success is not None:
         summary["bc_success_rate"] = bc_success
     if cfg.keep_best:
         summary["best_iteration"] = int(metrics["is_best"].argmax()) + 1

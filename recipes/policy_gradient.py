@@ -18,20 +18,24 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
 from rlblocks.collectors.fast_rollout import VectorGymEnv, epoch_minibatches, loss_data_keys
-from rlblocks.recipes._config import parse_config
+from rlblocks.recipes._config import flag, parse_config, registered_env, valid_device
 from rlblocks.recipes.common import (
+    RunDir,
+    default_out_dir,
     load_checkpoint,
     make_adam,
     make_collector,
     orthogonal_init_,
     plot_learning_curve,
+    recipe_name,
+    reseed_collector,
     save_checkpoint,
     seed_everything,
 )
@@ -42,44 +46,48 @@ POLICIES = ("normal", "tanh-normal")
 
 @dataclass
 class Config:
-    env: str = field(default="Pendulum-v1", metadata={"help": "Gymnasium id"})
-    loss: str = field(default="ppo", metadata={"help": f"one of {LOSSES}"})
-    total_frames: int = field(default=100_000, metadata={"help": "environment steps in all"})
-    frames_per_batch: int = field(default=1024, metadata={"help": "steps per collected batch (all workers)"})
-    epochs: int = field(default=10, metadata={"help": "passes over each batch (PPO; critic for TRPO/NPG)"})
-    minibatch_size: int = field(default=64, metadata={"help": "samples per gradient step"})
-    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate (actor and critic)"})
-    gamma: float = field(default=0.9, metadata={"help": "discount"})
-    gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
-    clip_epsilon: float = field(default=0.2, metadata={"help": "PPO clip range"})
-    entropy_coeff: float = field(default=0.0, metadata={"help": "PPO entropy bonus"})
-    delta: float = field(default=0.01, metadata={"help": "TRPO KL radius / NPG step size"})
-    max_grad_norm: float = field(default=0.5, metadata={"help": "gradient clipping of Adam steps (<= 0: off)"})
-    adam_eps: float = field(default=1e-5, metadata={"help": "Adam epsilon (stable-baselines3's 1e-5)"})
-    critic_coeff: float = field(default=0.5, metadata={"help": "weight of the critic loss"})
-    critic_loss: str = field(default="l2", metadata={"help": "critic loss: l2, smooth_l1 or l1"})
-    normalize_advantage: bool = field(default=True, metadata={"help": "standardise advantages per minibatch"})
-    cg_iters: int = field(default=10, metadata={"help": "conjugate-gradient iterations (TRPO/NPG)"})
-    damped_step_size: bool = field(default=False, metadata={
-        "help": "TRPO: size the step with s^T (F + damping I) s, as sb3-contrib and Schulman's code do"})
-    kl_direction: str = field(default="old_new", metadata={
-        "help": "TRPO: the trust region's KL, old_new = KL(pi_old || pi) (the paper's) or new_old (sb3-contrib's)"})
-    kl_action_reduction: str = field(default="sum", metadata={
-        "help": "TRPO: the KL over action dims, sum (the joint policy's, the paper's) or mean (sb3-contrib's)"})
-    hidden: int = field(default=64, metadata={"help": "width of the two hidden layers (actor and critic)"})
-    ortho_init: bool = field(default=True, metadata={"help": "orthogonal init, gain sqrt(2); heads 0.01 / 1 (SB3)"})
-    policy: str = field(default="normal", metadata={"help": f"continuous-action policy, one of {POLICIES}"})
-    num_envs: int = field(default=8, metadata={"help": "env copies stepped together per collector process"})
-    compile: bool = field(default=False, metadata={"help": "torch.compile the minibatch loss (pays on long runs)"})
-    workers: int = field(default=1, metadata={"help": "collector processes (MultiSyncCollector when > 1)"})
-    threads: int = field(default=1, metadata={"help": "torch intra-op threads (0: torch's default); a 64-wide MLP "
-                                              "on CPU runs fastest on one, several threads thrash on a loaded box"})
-    seed: int = field(default=0, metadata={"help": "random seed"})
-    device: str = field(default="cpu", metadata={"help": "torch device"})
-    eval_episodes: int = field(default=5, metadata={"help": "deterministic episodes at the end"})
-    out_dir: str = field(default="outputs/policy-gradient", metadata={"help": "CSV log, checkpoint, PNG"})
-    checkpoint_every: int = field(default=10, metadata={"help": "batches between checkpoints"})
-    resume: bool = field(default=False, metadata={"help": "continue from out_dir/checkpoint.pt"})
+    env: str = flag("Pendulum-v1", "Gymnasium id", check=registered_env)
+    loss: str = flag("ppo", f"one of {LOSSES}")
+    total_frames: int = flag(100_000, "environment steps in all", range="[1, inf)", shapes_run=False)
+    frames_per_batch: int = flag(1024, "steps per collected batch (all workers)", range="[1, inf)")
+    epochs: int = flag(10, "passes over each batch (PPO; critic for TRPO/NPG)", range="[1, inf)")
+    minibatch_size: int = flag(64, "samples per gradient step", range="[1, inf)")
+    lr: float = flag(1e-3, "Adam learning rate (actor and critic)", range="(0, inf)")
+    gamma: float = flag(0.9, "discount", range="(0, 1]")
+    gae_lambda: float = flag(0.95, "GAE lambda", range="[0, 1]")
+    clip_epsilon: float = flag(0.2, "PPO clip range", range="(0, inf)")
+    entropy_coeff: float = flag(0.0, "PPO entropy bonus", range="[0, inf)")
+    delta: float = flag(0.01, "TRPO KL radius / NPG step size", range="(0, inf)")
+    max_grad_norm: float = flag(0.5, "gradient clipping of Adam steps (<= 0: off)", range="(-inf, inf)")
+    adam_eps: float = flag(1e-5, "Adam epsilon (stable-baselines3's 1e-5)", range="(0, inf)")
+    critic_coeff: float = flag(0.5, "weight of the critic loss", range="[0, inf)")
+    critic_loss: str = flag("l2", "critic loss: l2, smooth_l1 or l1", choices=("l2", "smooth_l1", "l1"))
+    normalize_advantage: bool = flag(True, "standardise advantages per minibatch")
+    cg_iters: int = flag(10, "conjugate-gradient iterations (TRPO/NPG)", range="[1, inf)")
+    damped_step_size: bool = flag(False,
+        "TRPO: size the step with s^T (F + damping I) s, as sb3-contrib and Schulman's code do")
+    kl_direction: str = flag("old_new",
+        "TRPO: the trust region's KL, old_new = KL(pi_old || pi) (the paper's) or new_old (sb3-contrib's)",
+        choices=("old_new", "new_old"))
+    kl_action_reduction: str = flag("sum",
+        "TRPO: the KL over action dims, sum (the joint policy's, the paper's) or mean (sb3-contrib's)",
+        choices=("sum", "mean"))
+    hidden: int = flag(64, "width of the two hidden layers (actor and critic)", range="[1, inf)")
+    ortho_init: bool = flag(True, "orthogonal init, gain sqrt(2); heads 0.01 / 1 (SB3)")
+    policy: str = flag("normal", f"continuous-action policy, one of {POLICIES}")
+    num_envs: int = flag(8, "env copies stepped together per collector process", range="[1, inf)")
+    compile: bool = flag(False, "torch.compile the minibatch loss (pays on long runs)", shapes_run=False)
+    workers: int = flag(1, "collector processes (MultiSyncCollector when > 1)", range="[1, inf)")
+    threads: int = flag(1, "torch intra-op threads (0: torch's default); a 64-wide MLP on CPU runs fastest on one, "
+                        "several threads thrash on a loaded box", range="[0, inf)", shapes_run=False)
+    seed: int = flag(0, "random seed", range="[0, inf)")
+    device: str = flag("cpu", "torch device", check=valid_device, shapes_run=False)
+    eval_episodes: int = flag(5, "deterministic episodes at the end", range="[0, inf)", shapes_run=False)
+    out_dir: str = flag("outputs/policy-gradient", "CSV log, checkpoint, PNG (default outputs/RECIPE-NAME)")
+    checkpoint_every: int = flag(20, "batches between checkpoints (the envs are re-seeded and reset there)",
+                                 range="[1, inf)")
+    resume: bool = flag(False, "continue the run in --out-dir from its checkpoint (same settings)")
+    overwrite: bool = flag(False, "replace the run in --out-dir (only the files this recipe writes)")
 
 
 def make_env(name: str, device: str = "cpu", num_envs: int = 1):
@@ -173,18 +181,27 @@ def evaluate(env, actor, episodes: int, max_steps: int = 1000) -> float:
 
 
 def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None) -> dict:
-    cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
+    cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0],
+                       defaults=default_out_dir(prog, defaults))
     if cfg.loss not in LOSSES:
         raise SystemExit(f"--loss must be one of {LOSSES}; got {cfg.loss!r}")
     if cfg.policy not in POLICIES:
         raise SystemExit(f"--policy must be one of {POLICIES}; got {cfg.policy!r}")
-    if cfg.num_envs < 1 or cfg.frames_per_batch % (cfg.num_envs * cfg.workers):
+    if cfg.frames_per_batch % (cfg.num_envs * cfg.workers):
         raise SystemExit(f"--frames-per-batch ({cfg.frames_per_batch}) must be a multiple of --num-envs x --workers"
                          f" ({cfg.num_envs} x {cfg.workers})")
+    if cfg.total_frames < cfg.frames_per_batch:
+        raise SystemExit(f"--total-frames {cfg.total_frames} is less than one batch (--frames-per-batch "
+                         f"{cfg.frames_per_batch}): pass --total-frames >= {cfg.frames_per_batch}")
+    if cfg.minibatch_size > cfg.frames_per_batch and cfg.loss != "reinforce":
+        raise SystemExit(f"--minibatch-size {cfg.minibatch_size} is larger than a batch (--frames-per-batch "
+                         f"{cfg.frames_per_batch}): pass --minibatch-size <= {cfg.frames_per_batch}")
+    out = Path(cfg.out_dir)
+    logs = [cfg.loss]  # the CSV logger's folder
+    run = RunDir(out, recipe=recipe_name(prog), cfg=cfg, outputs=[*logs, "learning_curve.png"])
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
-    out = Path(cfg.out_dir)
     env = make_env(cfg.env, cfg.device)  # one copy: shapes and the final evaluation
     env.set_seed(cfg.seed)
     actor, critic = make_actor_critic(env, cfg.hidden, cfg.policy)
@@ -201,15 +218,21 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
         minibatch_loss = torch.compile(minibatch_loss)
     modules, optims = {"loss": loss}, {"optim": optim}
     frames, curve = 0, ([], [])
-    ckpt = out / "checkpoint.pt"
+    run.open()
     if cfg.resume:
-        meta = load_checkpoint(ckpt, modules=modules, optimizers=optims)
+        meta = load_checkpoint(run.checkpoint, modules=modules, optimizers=optims)
         frames, curve = meta["frames"], tuple(meta["extra"].get("curve", ([], [])))
+        run.truncate_csv(logs, meta["extra"].get("csv_rows", {}))  # rows logged after the checkpoint go
     remaining = max(cfg.total_frames - frames, 0)
     remaining -= remaining % cfg.frames_per_batch
     from torchrl.record.loggers import CSVLogger
 
     logger = CSVLogger(exp_name=cfg.loss, log_dir=str(out))
+
+    def checkpoint() -> None:
+        save_checkpoint(run.checkpoint, modules=modules, optimizers=optims, frames=frames,
+                        extra={"curve": curve, "csv_rows": run.csv_rows(logs)})
+
     start, start_cpu = time.perf_counter(), time.process_time()
     summary = {"frames": frames, "train_return": float("nan")}
     if remaining > 0:
@@ -219,7 +242,7 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
             total_frames=remaining, workers=cfg.workers, device=cfg.device, seed=cfg.seed + frames,
         )
         bar = tqdm(total=cfg.total_frames, initial=frames, desc=f"{prog} [{cfg.loss}]", unit="frames")
-        for batch_idx, batch in enumerate(collector):
+        for batch in collector:
             metrics = update(cfg, loss, optim, batch, natural, minibatch_loss)
             frames += batch.numel()
             done = batch["next", "done"].squeeze(-1)
@@ -233,12 +256,18 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
                 logger.log_scalar(key, value, step=frames)
             bar.update(batch.numel())
             collector.update_policy_weights_()
-            if (batch_idx + 1) % cfg.checkpoint_every == 0:
-                save_checkpoint(ckpt, modules=modules, optimizers=optims, frames=frames,
-                                extra={"curve": curve})
+            if (frames // cfg.frames_per_batch) % cfg.checkpoint_every == 0 and frames < cfg.total_frames:
+                checkpoint()
+                # Exact --resume: the checkpoint holds the weights, optimizer and global RNG states, not the envs'
+                # (a gym env's internal state does not serialise in general). So at every checkpoint the envs are
+                # re-seeded from (seed, frames) and reset, in the uninterrupted run as in a resumed one (which
+                # builds its collector with that seed): both continue from the same state. GAE bootstraps a
+                # batch's last step from its next value, so cutting episodes there does not bias the targets;
+                # with the default 20 batches between checkpoints the cut is rare against the episode lengths.
+                reseed_collector(collector, cfg.seed + frames)
         bar.close()
         collector.shutdown()
-        save_checkpoint(ckpt, modules=modules, optimizers=optims, frames=frames, extra={"curve": curve})
+        checkpoint()
     seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - start_cpu
     summary.update(frames=frames, seconds=seconds, cpu_seconds=cpu_seconds,
                    train_return=curve[1][-1] if curve[1] else float("nan"))
@@ -247,7 +276,8 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
         logger.log_scalar("eval_return", summary["eval_return"], step=frames)
     if curve[0]:
         plot_learning_curve({cfg.loss: curve}, out / "learning_curve.png", title=f"{cfg.env}: {cfg.loss}")
-    print(f"{prog}: {frames} frames in {seconds:.1f} s, final train return {summary['train_return']:.1f}"
+    train = f"final train return {summary['train_return']:.1f}" if curve[1] else "no episode ended in training"
+    print(f"{prog}: {frames} frames in {seconds:.1f} s, {train}"
           + (f", eval return {summary['eval_return']:.1f}" if "eval_return" in summary else ""))
     return summary
 

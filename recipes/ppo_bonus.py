@@ -13,38 +13,47 @@ frame at which the far reward was first reached and the greedy policy's return, 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from rlblocks.collectors.fast_rollout import epoch_minibatches, loss_data_keys
-from rlblocks.recipes._config import parse_config
-from rlblocks.recipes.common import make_collector, seed_everything
+from rlblocks.recipes._config import flag, parse_config
+from rlblocks.recipes.common import (
+    RunDir,
+    load_checkpoint,
+    make_collector,
+    recipe_name,
+    save_checkpoint,
+    seed_everything,
+)
 
 VARIANTS = ("plain", "count")
 
 
 @dataclass
 class Config:
-    variants: str = field(default="plain,count", metadata={"help": f"comma-separated subset of {VARIANTS}"})
-    chain: int = field(default=20, metadata={"help": "number of states of the chain"})
-    horizon: int = field(default=0, metadata={"help": "steps per episode (0: 1.5 x chain)"})
-    small_reward: float = field(default=0.01, metadata={"help": "reward of going left at the left end"})
-    beta: float = field(default=0.1, metadata={"help": "count bonus scale: beta / sqrt(N(s'))"})
-    total_frames: int = field(default=20_000, metadata={"help": "environment steps per variant"})
-    frames_per_batch: int = field(default=1_000, metadata={"help": "steps per batch (all envs and workers)"})
-    num_envs: int = field(default=10, metadata={"help": "chain copies stepped together per collector process"})
-    workers: int = field(default=1, metadata={"help": "collector processes (MultiSyncCollector when > 1)"})
-    epochs: int = field(default=4, metadata={"help": "PPO passes over each batch"})
-    minibatch_size: int = field(default=250, metadata={"help": "samples per gradient step"})
-    lr: float = field(default=3e-3, metadata={"help": "Adam learning rate"})
-    gamma: float = field(default=0.99, metadata={"help": "discount"})
-    gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
-    entropy_coeff: float = field(default=0.01, metadata={"help": "PPO entropy bonus"})
-    hidden: int = field(default=32, metadata={"help": "hidden width of actor and critic"})
-    seed: int = field(default=0, metadata={"help": "random seed"})
-    out_dir: str = field(default="outputs/ppo-bonus", metadata={"help": "CSV logs and the PNG"})
+    variants: str = flag("plain,count", f"comma-separated subset of {VARIANTS}")
+    chain: int = flag(20, "number of states of the chain", range="[2, inf)")
+    horizon: int = flag(0, "steps per episode (0: 1.5 x chain)", range="[0, inf)")
+    small_reward: float = flag(0.01, "reward of going left at the left end", range="(-inf, inf)")
+    beta: float = flag(0.1, "count bonus scale: beta / sqrt(N(s'))", range="[0, inf)")
+    total_frames: int = flag(20_000, "environment steps per variant", range="[1, inf)")
+    frames_per_batch: int = flag(1_000, "steps per batch (all envs and workers)", range="[1, inf)")
+    num_envs: int = flag(10, "chain copies stepped together per collector process", range="[1, inf)")
+    workers: int = flag(1, "collector processes (MultiSyncCollector when > 1)", range="[1, inf)")
+    epochs: int = flag(4, "PPO passes over each batch", range="[1, inf)")
+    minibatch_size: int = flag(250, "samples per gradient step", range="[1, inf)")
+    lr: float = flag(3e-3, "Adam learning rate", range="(0, inf)")
+    gamma: float = flag(0.99, "discount", range="(0, 1]")
+    gae_lambda: float = flag(0.95, "GAE lambda", range="[0, 1]")
+    entropy_coeff: float = flag(0.01, "PPO entropy bonus", range="[0, inf)")
+    hidden: int = flag(32, "hidden width of actor and critic", range="[1, inf)")
+    seed: int = flag(0, "random seed", range="[0, inf)")
+    out_dir: str = flag("outputs/ppo-bonus", "CSV logs, checkpoint and the PNG")
+    resume: bool = flag(False, "continue the run in --out-dir: finished variants are kept (same settings)")
+    overwrite: bool = flag(False, "replace the run in --out-dir (only the files this recipe writes)")
 
 
 def make_env(cfg: Config, bonus=None, seed: int | None = None):
@@ -173,13 +182,24 @@ def main(argv=None, prog: str = "ppo-bonus", defaults: dict | None = None) -> di
     if cfg.frames_per_batch % (cfg.num_envs * cfg.workers):
         raise SystemExit(f"--frames-per-batch ({cfg.frames_per_batch}) must be a multiple of --num-envs x --workers "
                          f"({cfg.num_envs} x {cfg.workers})")
+    run = RunDir(cfg.out_dir, recipe=recipe_name(prog), cfg=cfg, outputs=[*variants, "ppo_bonus.png"])
+    run.open()
     results = {}
+    if cfg.resume:  # a checkpoint after each finished variant: those are kept, an unfinished one runs again
+        meta = load_checkpoint(run.checkpoint, modules={}, optimizers={})
+        results = meta["extra"]["results"]
+        run.truncate_csv(variants, meta["extra"]["csv_rows"])
     for variant in variants:
+        if variant in results:
+            continue
         start = time.perf_counter()
         results[variant] = train(cfg, variant)
+        save_checkpoint(run.checkpoint, modules={}, optimizers={}, frames=len(results),
+                        extra={"results": results, "csv_rows": run.csv_rows(variants)})
         res = results[variant]
+        first = res["first_far_frame"] if res["first_far_frame"] is not None else "never"
         print(f"{prog} [{variant}]: {res['frames']} frames in {time.perf_counter() - start:.1f} s; far reward first "
-              f"reached at frame {res['first_far_frame']}; share of the last batch's episodes reaching it "
+              f"reached at frame {first}; share of the last batch's episodes reaching it "
               f"{res['final_far_fraction']:.2f}; greedy return {res['greedy_return']:.2f}")
     plot(results, Path(cfg.out_dir) / "ppo_bonus.png", title=f"chain of {cfg.chain} states, seed {cfg.seed}")
     return results

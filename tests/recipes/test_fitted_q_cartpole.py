@@ -31,7 +31,7 @@ def test_recipe_runs_tiny(loss, runs):
     assert (path / "checkpoint.pt").is_file() and (path / "learning_curve.png").is_file()
     scalars = path / loss / "scalars"
     assert (scalars / "train_return.csv").is_file()
-    assert (scalars / ("loss_value.csv" if loss == "fitted-q" else "loss.csv")).is_file()
+    assert (scalars / "loss.csv").is_file()  # FittedQLoss writes "loss" as DQNLoss does (losses/fitted_q.py)
 
 
 def test_both_losses_train_the_same_weights_in_the_same_loop(runs):

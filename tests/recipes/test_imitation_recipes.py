@@ -51,7 +51,8 @@ def test_bc_recipe_tiny(tmp_path):
     losses = [float(line.split(",")[1]) for line in csv]
     assert len(losses) == 4 and losses[-1] < losses[0]  # 4 logged chunks; 40 Adam steps lower the regression loss
     with pytest.raises(SystemExit, match="holds only 20 episodes"):
-        bc_fetchreach.main(["--dataset", str(REACH), "--demos", "21", "--out-dir", str(tmp_path)])
+        bc_fetchreach.main(["--dataset", str(REACH), "--demos", "21", "--out-dir", str(tmp_path / "again")])
+    assert not (tmp_path / "again").exists()  # refused before anything was written
 
 
 def test_dagger_recipe_tiny_records_its_own_demos(tmp_path):
