@@ -104,7 +104,7 @@ class CountBonus(CountTable):
         return count_bonus(self.visits(obs, action), self.beta)
 
     def update(self, obs: Tensor, action: Tensor | None = None) -> None:
-        self._increment(self.index(obs, action).reshape(-1))
+        self.increment(self.index(obs, action).reshape(-1))
 
 
 class HashCountBonus(CountTable):
@@ -167,7 +167,7 @@ class HashCountBonus(CountTable):
         return count_bonus(self.visits(obs), self.beta)
 
     def update(self, obs: Tensor, action: Tensor | None = None) -> None:
-        self._increment(self.code(obs).reshape(-1))
+        self.increment(self.code(obs).reshape(-1))
 
 
 class RNDBonus(nn.Module):
