@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torchrl.envs import Compose, ObservationNorm
 
-from .lerobot_format import LeRobotFormatError, aggregate_stats, episode_stats, feature_to_key
+from .lerobot_format import LeRobotFormatError, aggregate_stats, episode_stats, feature_to_key, stats_path
 from .lerobot_read import LeRobotMeta, LeRobotReplayBuffer, load_lerobot, resolve_root
 from .lerobot_record import record, split_episodes, write_lerobot
 from .lerobot_video import LeRobotFrames, decode_frames
@@ -63,9 +63,11 @@ def stats_transform(
     result goes on a replay buffer (``rb.append_transform``) or, for observations, on an env
     (``TransformedEnv(env, transform)``; use a separate instance for each).
 
+    A dataset without statistics, or a feature they lack, is an error (never a transform that normalises nothing).
+
     Args:
         stats: a :class:`LeRobotMeta` (its stats and key map), or a dict ``{feature: {"mean": ..., ...}}``.
-        features: LeRobot feature names; default every ``observation*`` feature that has stats.
+        features: LeRobot feature names; default every ``observation*`` feature of the dataset (of the dict).
         mode: ``"mean_std"`` or ``"min_max"``.
         key_map: LeRobot name -> TorchRL key (default the meta's, else the reader's rule).
         eps: smallest spread treated as non-constant.
@@ -73,15 +75,34 @@ def stats_transform(
     """
     if mode not in ("mean_std", "min_max"):
         raise ValueError(f"mode must be 'mean_std' or 'min_max', got {mode!r}")
+    source, observed = "the stats dict", lambda f: f == "observation" or f.startswith("observation.")
     if isinstance(stats, LeRobotMeta):
-        key_map = stats.key_map if key_map is None else key_map
-        stats = stats.stats
+        meta, key_map = stats, stats.key_map if key_map is None else key_map
+        source = str(stats_path(meta.root, meta.version) or meta.root / "meta" / "stats.json")
+        if not meta.stats:
+            raise LeRobotFormatError(
+                f"{source} not found: the dataset has no statistics to normalise by. Compute them over the frames "
+                "(rlblocks.imitation.lerobot.episode_stats per episode, aggregate_stats over episodes) and pass the "
+                "dict as stats_transform(stats={feature: {'mean': ..., 'std': ...}}), or rewrite the dataset with "
+                "LeRobotWriter, which writes meta/stats.json."
+            )
+        if features is None:
+            features = [f for f in meta.features if observed(f)]
+        stats = meta.stats
     if features is None:
-        features = [f for f in stats if f == "observation" or f.startswith("observation.")]
+        features = [f for f in stats if observed(f)]
+    if not features:
+        raise ValueError(f"no observation feature in {source}; pass the features to normalise, features=[...].")
     norms = []
     for name in features:
         if name not in stats:
-            raise KeyError(f"no statistics for {name!r} (have {sorted(stats)}); pass features=[...] from those.")
+            raise KeyError(f"{source} has no statistics for {name!r} (it has {sorted(stats)}); pass features=[...] "
+                           "from those, or recompute the statistics with episode_stats / aggregate_stats.")
+        needed = ("mean", "std") if mode == "mean_std" else ("min", "max")
+        absent = [k for k in needed if k not in stats[name]]
+        if absent:
+            raise KeyError(f"{source}: the statistics of {name!r} lack {absent} (mode={mode!r}); recompute them with "
+                           "episode_stats / aggregate_stats, or pick the other mode.")
         s = {k: torch.as_tensor(np.asarray(v, dtype=np.float64), dtype=torch.float32, device=device)
              for k, v in stats[name].items()}
         if mode == "mean_std":

@@ -19,11 +19,13 @@ episode_{episode_index:06d}.parquet`` and ``videos/chunk-{episode_chunk:03d}/{vi
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 V30 = "v3.0"
@@ -61,38 +63,100 @@ def resolve_root(source: str | os.PathLike, revision: str | None = None) -> Path
     """A local dataset folder: ``source`` itself, lerobot's cache (``$HF_LEROBOT_HOME/<repo id>``), or a hub snapshot.
 
     Hub downloads go through ``huggingface_hub.snapshot_download`` (its cache, ``HF_HOME`` and ``HF_HUB_OFFLINE``).
+    A missing ``owner/name`` path fails naming both tries: the local folder and the hub (and why the hub failed).
     """
     path = Path(source).expanduser()
     if path.exists() or not _REPO_ID.fullmatch(str(source)):
         if not path.is_dir():
-            raise FileNotFoundError(f"{path}: no such folder, and not a hub repo id of the form 'owner/name'.")
+            what = "is a file, not a folder" if path.exists() else "no such folder"
+            raise FileNotFoundError(f"{path}: {what}, and not a hub repo id of the form 'owner/name'.")
         return path
     home = Path(os.environ.get("HF_LEROBOT_HOME", Path(os.environ.get("HF_HOME", "~/.cache/huggingface")) / "lerobot"))
     cached = home.expanduser() / str(source)
     if (cached / "meta" / "info.json").is_file():
         return cached
+    tried = (f"{source!r} was tried as a local folder ({path.absolute()}: does not exist; lerobot's cache {cached}: "
+             "no meta/info.json) and as a hub dataset repo id")
     try:
         from huggingface_hub import snapshot_download
     except ImportError as err:
         raise ImportError(
-            f"{source!r} is not a local folder; downloading it from the hub needs `pip install huggingface_hub`. "
-            "Or pass the path of a local LeRobot folder."
+            f"{tried}: huggingface_hub is not installed. To download it, `pip install huggingface_hub` "
+            "(or rlblocks[hub]); or pass the path of a local LeRobot folder."
         ) from err
-    return Path(snapshot_download(repo_id=str(source), repo_type="dataset", revision=revision))
+    try:
+        return Path(snapshot_download(repo_id=str(source), repo_type="dataset", revision=revision))
+    except Exception as err:  # the hub's own error types are not importable without huggingface_hub
+        raise FileNotFoundError(f"{tried}: {_hub_failure(err, revision)}") from err
+
+
+def _hub_failure(err: Exception, revision: str | None) -> str:
+    """Why a hub download failed, and what to do, from the class names of huggingface_hub's (or the network's) error."""
+    names = {c.__name__ for c in type(err).__mro__}
+    if "OfflineModeIsEnabled" in names or "LocalEntryNotFoundError" in names or os.environ.get("HF_HUB_OFFLINE"):
+        return (f"offline (HF_HUB_OFFLINE or no network) and not in the hub cache ({err}). Download it once online, "
+                "or pass the path of a local LeRobot folder.")
+    if "RevisionNotFoundError" in names:
+        return f"the hub repo has no revision {revision!r} ({err}); pass an existing revision (branch, tag or commit)."
+    if "GatedRepoError" in names:
+        return f"the hub repo is gated ({err}); accept its terms on the hub and log in (`hf auth login`)."
+    if "RepositoryNotFoundError" in names:
+        return (f"the hub has no such dataset repo, or it is private ({err}); check the spelling, log in for a "
+                "private repo (`hf auth login`), or pass the path of a local LeRobot folder.")
+    if names & {"ConnectionError", "ConnectError", "Timeout", "TimeoutError", "ReadTimeout", "ConnectTimeout"}:
+        return f"the hub could not be reached ({type(err).__name__}: {err}); check the network or use a local folder."
+    return f"the hub download failed ({type(err).__name__}: {err}); fix that, or pass a local LeRobot folder."
+
+
+def check_finished(root: Path) -> None:
+    """Raise :class:`UnfinishedWriteError` when ``root`` holds :data:`UNFINISHED_MARKER` (an interrupted write)."""
+    marker = root / UNFINISHED_MARKER
+    if not marker.exists():
+        return
+    fps = "<fps>"
+    try:  # the writer may record its fps in the marker; the message only needs it as a hint
+        recorded = json.loads(marker.read_text())
+        if isinstance(recorded, dict) and _positive_number(recorded.get("fps")):
+            fps = recorded["fps"]
+    except (OSError, ValueError):
+        pass
+    raise UnfinishedWriteError(
+        f"unfinished write at {root} (a LeRobotWriter was interrupted; {marker.name} is still there); resume it with "
+        f"LeRobotWriter({str(root)!r}, fps={fps}, resume=True) and call finalize(), or `rlblocks run record --resume "
+        "true`; or delete the folder."
+    )
+
+
+def read_json(path: Path, what: str):
+    """Parse a JSON file, naming the path and the fix when it is truncated or corrupt."""
+    try:
+        return json.loads(path.read_bytes())
+    except (ValueError, UnicodeDecodeError) as err:  # JSONDecodeError is a ValueError
+        raise LeRobotFormatError(f"{path} is not valid JSON ({err}), so {what} cannot be read: the file is truncated "
+                                 "or corrupt; re-download the dataset (or restore the file), or re-record it.") from err
+
+
+def read_parquet(path: Path, columns: list[str] | None = None, *, schema_only: bool = False):
+    """``pq.read_table`` (or ``pq.read_schema``) naming the path and the fix when the file is truncated or corrupt."""
+    try:
+        return pq.read_schema(path) if schema_only else pq.read_table(path, columns=columns)
+    except (pa.ArrowException, OSError) as err:
+        detail = " ".join(str(err).split())  # arrow's messages span lines
+        raise LeRobotFormatError(f"{path}: not a readable parquet file ({type(err).__name__}: {detail}); it is "
+                                 "truncated or corrupt: re-download the dataset, or re-record it.") from err
 
 
 def read_info(root: Path) -> dict:
-    """Read ``meta/info.json`` and check the codebase version."""
+    """Read ``meta/info.json``: codebase version, a positive fps, the path template, totals and feature entries."""
     path = root / "meta" / "info.json"
     if not path.is_file():
         raise LeRobotFormatError(
             f"{path} not found: {root} is not a LeRobot dataset folder. Point `source` at the dataset root "
             "(the folder holding meta/ and data/), or pass a hub repo id such as 'lerobot/pusht'."
         )
-    try:
-        info = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise LeRobotFormatError(f"{path} is not valid JSON ({err}); restore it from the original dataset.") from err
+    info = read_json(path, "the dataset's features")
+    if not isinstance(info, dict):
+        raise LeRobotFormatError(f"{path} holds a {type(info).__name__}, not an object; restore it from the dataset.")
     version = info.get("codebase_version")
     if version not in SUPPORTED_VERSIONS:
         raise LeRobotFormatError(
@@ -100,10 +164,30 @@ def read_info(root: Path) -> dict:
             "Convert the dataset with the lerobot package (lerobot.datasets.v30.convert_dataset_v21_to_v30) "
             "or download a supported revision."
         )
-    for field in ("fps", "features"):
-        if field not in info:
-            raise LeRobotFormatError(f"{path} has no {field!r} field; it is truncated or not a LeRobot info.json.")
+    for name in ("fps", "features", "data_path", "total_episodes", "total_frames"):
+        if name not in info:
+            raise LeRobotFormatError(f"{path} has no {name!r} field; it is truncated or not a LeRobot info.json: "
+                                     "restore it from the original dataset.")
+    if not _positive_number(info["fps"]):
+        raise LeRobotFormatError(f"{path}: fps is {info['fps']!r}, not a positive number; set it to the frame rate "
+                                 "the data was recorded at.")
+    if not isinstance(info["data_path"], str):
+        raise LeRobotFormatError(f"{path}: data_path is {info['data_path']!r}, not a path template such as "
+                                 f"{DATA_PATH_V30!r}; restore it from the original dataset.")
+    for name in ("total_episodes", "total_frames"):
+        if isinstance(info[name], bool) or not isinstance(info[name], int) or info[name] < 0:
+            raise LeRobotFormatError(f"{path}: {name} is {info[name]!r}, not a count; restore it from the dataset.")
+    if not isinstance(info["features"], dict):
+        raise LeRobotFormatError(f"{path}: features is not an object of name -> {{dtype, shape}}; restore it.")
+    for name, feature in info["features"].items():
+        if not isinstance(feature, dict) or "dtype" not in feature or not isinstance(feature.get("shape"), list):
+            raise LeRobotFormatError(f"{path}: feature {name!r} needs a 'dtype' and a 'shape' list, got {feature!r}; "
+                                     "fix that entry of features or restore info.json from the dataset.")
     return info
+
+
+def _positive_number(x) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) and x > 0
 
 
 def feature_to_key(name: str, key_map: dict | None = None):
@@ -124,7 +208,7 @@ def read_tasks(root: Path, version: str) -> list[str]:
     if version == V30:
         path = root / "meta" / "tasks.parquet"
         _require(path, "the task list")
-        table = pq.read_table(path)
+        table = read_parquet(path)
         names = table.column_names
         text_col = "task" if "task" in names else next((n for n in names if n != "task_index"), None)
         if "task_index" not in names or text_col is None:
@@ -133,15 +217,23 @@ def read_tasks(root: Path, version: str) -> list[str]:
     else:
         path = root / "meta" / "tasks.jsonl"
         _require(path, "the task list")
-        pairs = ((row["task_index"], row["task"]) for row in _jsonl(path))
+        rows = list(_jsonl(path))
+        _require_fields(path, rows, ("task_index", "task"))
+        pairs = ((row["task_index"], row["task"]) for row in rows)
     tasks = dict(pairs)
     if sorted(tasks) != list(range(len(tasks))):
         raise LeRobotFormatError(f"{path}: task_index values {sorted(tasks)} are not 0..{len(tasks) - 1}.")
     return [tasks[i] for i in range(len(tasks))]
 
 
-def read_episodes(root: Path, version: str) -> list[dict]:
-    """One dict per episode, sorted by episode_index (v3.0: the non-stats columns of meta/episodes)."""
+def read_episodes(root: Path, version: str, columns: tuple[str, ...] = ()) -> list[dict]:
+    """One dict per episode, sorted by episode_index (v3.0: the non-stats columns of meta/episodes).
+
+    Checks that every row has ``episode_index``, ``length`` (v3.0: ``data/chunk_index``, ``data/file_index``) and the
+    extra ``columns``, without nulls, and that no episode_index repeats.
+    """
+    required = ("episode_index", "length", *(("data/chunk_index", "data/file_index") if version == V30 else ()))
+    required = tuple(dict.fromkeys((*required, *columns)))
     if version == V30:
         files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
         if not files:
@@ -149,30 +241,60 @@ def read_episodes(root: Path, version: str) -> list[dict]:
                 f"no {root / 'meta' / 'episodes'}/chunk-*/file-*.parquet: the episode index is missing; "
                 "re-download the dataset or rewrite it with LeRobotWriter."
             )
-        rows = []
+        rows, where = [], []
         for path in files:
-            schema = pq.read_schema(path)
-            keep = [n for n in schema.names if not n.startswith("stats/")]
-            rows.extend(pq.read_table(path, columns=keep).to_pylist())
+            schema = read_parquet(path, schema_only=True)
+            absent = [c for c in required if c not in schema.names]
+            if absent:
+                raise LeRobotFormatError(f"{path} lacks the episode columns {absent}; it is truncated or not written "
+                                         "by lerobot: re-download the dataset, or rewrite it with LeRobotWriter.")
+            table = read_parquet(path, columns=[n for n in schema.names if not n.startswith("stats/")])
+            nulls = [c for c in required if table.column(c).null_count]
+            if nulls:
+                raise LeRobotFormatError(f"{path}: the episode columns {nulls} have null entries; re-download the "
+                                         "dataset, or rewrite it with LeRobotWriter.")
+            rows.extend(table.to_pylist())
+            where.extend([path] * table.num_rows)
     else:
         path = root / "meta" / "episodes.jsonl"
         _require(path, "the episode index")
         rows = list(_jsonl(path))
-    return sorted(rows, key=lambda r: int(r["episode_index"]))
+        _require_fields(path, rows, required)
+        where = [path] * len(rows)
+    order = sorted(range(len(rows)), key=lambda i: int(rows[i]["episode_index"]))
+    index = [int(rows[i]["episode_index"]) for i in order]
+    repeated = sorted({a for a, b in zip(index, index[1:], strict=False) if a == b})
+    if repeated:
+        files = sorted({str(where[i]) for i in order if int(rows[i]["episode_index"]) in set(repeated)})
+        raise LeRobotFormatError(f"{files}: episodes {repeated[:10]} are listed more than once; the episode index is "
+                                 "corrupt: re-download the dataset, or rewrite it with LeRobotWriter.")
+    return [rows[i] for i in order]
 
 
 def read_stats(root: Path, version: str) -> dict[str, dict[str, np.ndarray]]:
-    """Dataset statistics: ``meta/stats.json``, else (v2.1) the aggregate of ``meta/episodes_stats.jsonl``."""
+    """Dataset statistics: ``meta/stats.json``, else (v2.1) the aggregate of ``meta/episodes_stats.jsonl``, else {}."""
+    path = stats_path(root, version)
+    if path is None:
+        return {}
+    if path.suffix == ".json":
+        raw = read_json(path, "the dataset statistics")
+        if not isinstance(raw, dict) or not all(isinstance(d, dict) for d in raw.values()):
+            raise LeRobotFormatError(f"{path} is not an object of feature -> {{stat: values}}; re-download it, or "
+                                     "recompute it (see rlblocks.imitation.lerobot.stats_transform).")
+        return {k: {s: np.asarray(v) for s, v in d.items()} for k, d in raw.items()}
+    rows = list(_jsonl(path))
+    _require_fields(path, rows, ("stats",))
+    stats = [{k: {s: np.asarray(v) for s, v in d.items()} for k, d in row["stats"].items()} for row in rows]
+    return aggregate_stats(stats)
+
+
+def stats_path(root: Path, version: str) -> Path | None:
+    """The file the dataset statistics come from (``meta/stats.json``, or v2.1's ``meta/episodes_stats.jsonl``)."""
     path = root / "meta" / "stats.json"
     if path.is_file():
-        raw = json.loads(path.read_text())
-        return {k: {s: np.asarray(v) for s, v in d.items()} for k, d in raw.items()}
+        return path
     per_episode = root / "meta" / "episodes_stats.jsonl"
-    if version != V30 and per_episode.is_file():
-        stats = [{k: {s: np.asarray(v) for s, v in d.items()} for k, d in row["stats"].items()}
-                 for row in _jsonl(per_episode)]
-        return aggregate_stats(stats)
-    return {}
+    return per_episode if version != V30 and per_episode.is_file() else None
 
 
 def episode_stats(array: np.ndarray, *, image: bool = False) -> dict[str, np.ndarray]:
@@ -232,8 +354,20 @@ def _require(path: Path, what: str) -> None:
         )
 
 
+def _require_fields(path: Path, rows: list, fields: tuple[str, ...]) -> None:
+    for i, row in enumerate(rows):
+        absent = [f for f in fields if not isinstance(row, dict) or row.get(f) is None]
+        if absent:
+            raise LeRobotFormatError(f"{path}: entry {i} has no {absent}; the file is truncated or corrupt: "
+                                     "re-download the dataset, or re-record it.")
+
+
 def _jsonl(path: Path):
-    with path.open() as fh:
-        for line in fh:
+    with path.open("rb") as fh:
+        for number, line in enumerate(fh, 1):
             if line.strip():
-                yield json.loads(line)
+                try:
+                    yield json.loads(line)
+                except (ValueError, UnicodeDecodeError) as err:
+                    raise LeRobotFormatError(f"{path}, line {number}: not valid JSON ({err}); the file is truncated "
+                                             "or corrupt: re-download the dataset, or re-record it.") from err

@@ -16,6 +16,8 @@ Layout of the stored TensorDict (one row per frame, TorchRL's ``("next", key)`` 
 from __future__ import annotations
 
 import os
+import re
+import struct
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,7 +25,6 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer, TensorStorage
@@ -33,9 +34,11 @@ from .lerobot_format import (
     DEFAULT_COLUMNS,
     V30,
     LeRobotFormatError,
+    check_finished,
     feature_to_key,
     read_episodes,
     read_info,
+    read_parquet,
     read_stats,
     read_tasks,
     resolve_root,
@@ -110,22 +113,42 @@ def load_lerobot(
         next_done_is: ``"terminated"`` (default) or ``"truncated"``: what LeRobot's ``next.done`` column means.
         revision: hub revision, for a repo id.
         device: where the stored tensors live.
+
+    Raises:
+        UnfinishedWriteError: the folder is a LeRobotWriter's unfinished write (it holds ``UNFINISHED_MARKER``).
+        LeRobotFormatError: the folder disagrees with its metadata (dtype, shape, NaN/inf, totals, frame numbering,
+            task indices, truncated or corrupt files); the message names the file and the fix. The reader never
+            writes to the folder, and its checks are vectorised over whole columns.
     """
     if next_done_is not in ("terminated", "truncated"):
         raise ValueError(f"next_done_is must be 'terminated' or 'truncated', got {next_done_is!r}")
     if set(exclude) & set(DEFAULT_COLUMNS):
         raise ValueError(f"exclude={list(exclude)}: the columns {list(DEFAULT_COLUMNS)} are always read.")
     root = resolve_root(source, revision)
+    check_finished(root)
     info = read_info(root)
+    info_path = root / "meta" / "info.json"
     version, key_map = info["codebase_version"], dict(key_map or {})
+    absent = [c for c in DEFAULT_COLUMNS if c not in info["features"]]
+    if absent:
+        raise LeRobotFormatError(f"{info_path}: features lacks {absent}, which every LeRobot dataset has; restore "
+                                 "info.json from the original dataset.")
     features = {k: v for k, v in info["features"].items() if k not in exclude and (video or v["dtype"] != "video")}
     for name, feat in features.items():
         if feat["dtype"] not in _TORCH_DTYPES and feat["dtype"] != "video":
-            raise NotImplementedError(f"{root / 'meta' / 'info.json'}: feature {name!r} has dtype {feat['dtype']!r},"
+            raise NotImplementedError(f"{info_path}: feature {name!r} has dtype {feat['dtype']!r},"
                                       f" which load_lerobot does not read; pass exclude=[{name!r}].")
-    all_episodes = read_episodes(root, version)
+    videos = [k for k, v in features.items() if v["dtype"] == "video"]
+    if videos and not isinstance(info.get("video_path"), str):
+        raise LeRobotFormatError(f"{info_path}: video features {videos} but video_path is {info.get('video_path')!r}; "
+                                 "restore info.json from the original dataset, or load with video=False.")
+    needed = tuple(f"videos/{n}/{c}" for n in videos for c in ("chunk_index", "file_index", "from_timestamp"))
+    all_episodes = read_episodes(root, version, needed if version == V30 else ())
+    _check_totals(root, info, all_episodes)
     by_index = {int(e["episode_index"]): e for e in all_episodes}
     wanted = sorted(by_index) if episodes is None else sorted(set(map(int, episodes)))
+    if not wanted:
+        raise ValueError("episodes selects no episode; pass at least one index, or episodes=None for all.")
     missing = [e for e in wanted if e not in by_index]
     if missing:
         raise ValueError(f"episodes {missing} are not in {root}; it holds episodes 0..{len(by_index) - 1}.")
@@ -133,9 +156,8 @@ def load_lerobot(
     meta = LeRobotMeta(root, info, read_tasks(root, version), eps, read_stats(root, version), key_map,
                        next_done_is=next_done_is)
     columns = {k: v for k, v in features.items() if v["dtype"] != "video"}
-    table, row_files = _read_frames(root, info, eps, columns)
+    table, row_files = _read_frames(root, info, eps, columns, np.array(sorted(by_index)), len(meta.tasks))
     td, successor = _frames_to_tensordict(table, row_files, columns, key_map, next_done_is)
-    videos = [k for k, v in features.items() if v["dtype"] == "video"]
     for name in videos:
         _add_video_refs(td, meta, name, table, successor)
     if device is not None:
@@ -153,19 +175,48 @@ def load_lerobot(
     return rb
 
 
-def _read_frames(root: Path, info: dict, eps: list[dict], columns: dict) -> tuple[pa.Table, np.ndarray]:
-    """The frames of ``eps`` sorted by (episode, frame), and the data file of each row."""
+def _data_files(info: dict, episodes: list[dict]) -> list[str]:
+    """The data file of each episode, relative to the dataset root (formatted once per distinct file)."""
+    template = info["data_path"]
     if info["codebase_version"] == V30:
-        groups: dict[Path, set[int]] = {}
-        for e in eps:
-            path = root / info["data_path"].format(chunk_index=e["data/chunk_index"], file_index=e["data/file_index"])
-            groups.setdefault(path, set()).add(int(e["episode_index"]))
-    else:
-        size = info.get("chunks_size", 1000)
-        groups = {root / info["data_path"].format(episode_chunk=int(e["episode_index"]) // size,
-                                                  chunk_index=int(e["episode_index"]) // size,
-                                                  episode_index=int(e["episode_index"])): {int(e["episode_index"])}
-                  for e in eps}
+        keys = [(e["data/chunk_index"], e["data/file_index"]) for e in episodes]
+        names = {k: template.format(chunk_index=k[0], file_index=k[1]) for k in set(keys)}
+        return [names[k] for k in keys]
+    size = info.get("chunks_size", 1000)
+    return [template.format(episode_chunk=ep // size, chunk_index=ep // size, episode_index=ep)
+            for ep in (int(e["episode_index"]) for e in episodes)]
+
+
+def _check_totals(root: Path, info: dict, episodes: list[dict]) -> None:
+    """info.json's totals equal what the episode index lists, and every data file on disk is one it lists."""
+    index = root / "meta" / ("episodes" if info["codebase_version"] == V30 else "episodes.jsonl")
+    frames = sum(int(e["length"]) for e in episodes)
+    if (info["total_episodes"], info["total_frames"]) != (len(episodes), frames):
+        raise LeRobotFormatError(
+            f"{root / 'meta' / 'info.json'} says total_episodes={info['total_episodes']}, total_frames="
+            f"{info['total_frames']} but {index} lists {len(episodes)} episodes of {frames} frames in all: the "
+            "episode index is incomplete or info.json is stale; re-download the dataset, or rewrite it."
+        )
+    on_disk = {p.relative_to(root).as_posix() for p in root.glob(re.sub(r"\{[^}]*\}", "*", info["data_path"]))}
+    unlisted = sorted(on_disk - set(_data_files(info, episodes)))
+    if unlisted:
+        raise LeRobotFormatError(
+            f"{[str(root / p) for p in unlisted[:5]]}: data files that {index} does not list (and info.json does not "
+            "count); the episode index is incomplete: re-download the dataset, or rewrite it."
+        )
+
+
+def _read_frames(root: Path, info: dict, eps: list[dict], columns: dict, known: np.ndarray,
+                 n_tasks: int) -> tuple[pa.Table, np.ndarray]:
+    """The frames of ``eps`` sorted by (episode, frame), and the data file of each row.
+
+    Checks (vectorised over whole columns): no rows of episodes that the episode index does not list, frame_index
+    steps by one within each episode, each episode's frame count, and task_index within the task list.
+    """
+    by_file: dict[str, set[int]] = {}
+    for e, name in zip(eps, _data_files(info, eps), strict=True):
+        by_file.setdefault(name, set()).add(int(e["episode_index"]))
+    groups = {root / name: wanted for name, wanted in by_file.items()}
     tables, files = [], []
     for path, wanted in groups.items():
         if not path.is_file():
@@ -173,21 +224,46 @@ def _read_frames(root: Path, info: dict, eps: list[dict], columns: dict) -> tupl
                 f"{path} not found (frames of episodes {sorted(wanted)}): re-download the dataset, or load the "
                 f"others with episodes=[...] leaving out {sorted(wanted)}."
             )
-        names = pq.read_schema(path).names
+        names = read_parquet(path, schema_only=True).names
         absent = [c for c in columns if c not in names]
         if absent:
             raise LeRobotFormatError(f"{path} lacks columns {absent} that meta/info.json declares; fix info.json's "
                                      "features or pass exclude=[...] for them.")
-        table = pq.read_table(path, columns=list(columns))
-        table = table.filter(pc.is_in(table["episode_index"], pa.array(sorted(wanted), pa.int64())))
+        table = read_parquet(path, columns=list(columns))
+        nulls = [c for c in DEFAULT_COLUMNS if table[c].null_count]
+        if nulls:
+            raise LeRobotFormatError(f"{path}: columns {nulls} have null entries; the file is corrupt: re-download "
+                                     "the dataset, or re-record it.")
+        present = pc.unique(table["episode_index"]).to_numpy()
+        unknown = np.setdiff1d(present, known)
+        if unknown.size:
+            raise LeRobotFormatError(
+                f"{path} holds frames of episodes {unknown[:10].tolist()} that the episode index (meta/episodes) does "
+                "not list; the episode index is incomplete: re-download the dataset, or rewrite it."
+            )
+        if not np.isin(present, np.fromiter(wanted, np.int64)).all():
+            table = table.filter(pc.is_in(table["episode_index"], pa.array(sorted(wanted), pa.int64())))
         tables.append(table)
         files.append(np.full(len(table), str(path), dtype=object))
-    table, row_files = pa.concat_tables(tables), np.concatenate(files)
+    try:
+        table = pa.concat_tables(tables)
+    except pa.ArrowInvalid as err:
+        raise LeRobotFormatError(f"{list(map(str, groups))}: the data files store different column types ({err}); "
+                                 "rewrite the dataset so that they agree with meta/info.json.") from err
+    row_files = np.concatenate(files)
     episode, frame = table["episode_index"].to_numpy(), table["frame_index"].to_numpy()
     order = np.lexsort((frame, episode))
     if not np.array_equal(order, np.arange(len(order))):
         table, row_files = table.take(pa.array(order)), row_files[order]
-        episode = episode[order]
+        episode, frame = episode[order], frame[order]
+    step = np.diff(frame)
+    bad = np.nonzero((episode[1:] == episode[:-1]) & (step != 1))[0]
+    if bad.size:
+        i = int(bad[0]) + 1
+        what = f"frame_index {frame[i]} appears twice" if step[i - 1] == 0 else \
+            f"frame_index jumps from {frame[i - 1]} to {frame[i]}"
+        raise LeRobotFormatError(f"{row_files[i]}: {what} in episode {episode[i]}; an episode's frames are numbered "
+                                 "0, 1, 2, ...: re-record that episode, or leave it out with episodes=[...].")
     counts = dict(zip(*np.unique(episode, return_counts=True), strict=True))
     for e in eps:
         got, want = int(counts.get(int(e["episode_index"]), 0)), int(e["length"])
@@ -195,24 +271,33 @@ def _read_frames(root: Path, info: dict, eps: list[dict], columns: dict) -> tupl
             where = sorted(set(row_files[episode == int(e["episode_index"])])) or list(groups)
             raise LeRobotFormatError(f"{where}: episode {e['episode_index']} has {got} frames but the episode index "
                                      f"says {want}; the data and meta/episodes disagree: re-download or rewrite.")
+    task = table["task_index"].to_numpy()
+    outside = (task < 0) | (task >= n_tasks)
+    if outside.any():
+        i = int(np.argmax(outside))
+        raise LeRobotFormatError(
+            f"{row_files[i]}: task_index {task[i]} at episode {episode[i]}, frame {frame[i]} is not in the task list "
+            f"(meta/tasks holds {n_tasks} tasks, 0..{n_tasks - 1}); add the task to meta/tasks or re-record."
+        )
     return table, row_files
 
 
 def _column(table: pa.Table, name: str, feature: dict, row_files: np.ndarray) -> np.ndarray:
-    """One column as ``[n, *shape]`` of the declared dtype, with its shape checked against info.json."""
+    """One column as ``[n, *shape]``, its shape and stored dtype checked against info.json and its floats finite."""
     arr, shape = table[name].combine_chunks(), tuple(feature["shape"])
     n, width = len(arr), int(np.prod(shape))
-    if arr.null_count:
-        raise LeRobotFormatError(f"{sorted(set(row_files))}: column {name!r} has {arr.null_count} nulls; "
-                                 "fill or drop those frames.")
-    per_row = None
-    while isinstance(arr.type, pa.ExtensionType) or pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type) \
-            or pa.types.is_fixed_size_list(arr.type):
+    per_row, nulls = None, arr.null_count
+    while not nulls and (isinstance(arr.type, pa.ExtensionType) or pa.types.is_list(arr.type)
+                         or pa.types.is_large_list(arr.type) or pa.types.is_fixed_size_list(arr.type)):
         arr = arr.storage if isinstance(arr.type, pa.ExtensionType) else arr
         if per_row is None and not pa.types.is_fixed_size_list(arr.type):
             lengths = pc.list_value_length(arr).to_numpy()
             per_row = None if lengths.size == 0 or (lengths == lengths[0]).all() else lengths
         arr = arr.flatten()
+        nulls = arr.null_count
+    if nulls:
+        raise LeRobotFormatError(f"{sorted(set(row_files))}: column {name!r} has {nulls} nulls; "
+                                 "fill or drop those frames.")
     values = arr.to_numpy(zero_copy_only=False)
     if per_row is not None or values.size != n * width:
         got = "a varying number of" if per_row is not None else (values.size // n if n else 0)
@@ -220,7 +305,22 @@ def _column(table: pa.Table, name: str, feature: dict, row_files: np.ndarray) ->
             f"{sorted(set(row_files))}: column {name!r} holds {got} values per frame but meta/info.json declares "
             f"shape {list(shape)}; correct the feature's shape in meta/info.json or rewrite the data."
         )
-    return values.reshape(n, *shape).astype(np.dtype(feature["dtype"]), copy=False)
+    if values.dtype != np.dtype(feature["dtype"]):
+        raise LeRobotFormatError(
+            f"{sorted(set(row_files))}: column {name!r} is stored as {values.dtype} but meta/info.json declares dtype "
+            f"{feature['dtype']!r}; correct the feature's dtype in meta/info.json to {str(values.dtype)!r}, or "
+            "rewrite the data."
+        )
+    values = values.reshape(n, *shape)
+    if values.dtype.kind == "f" and not np.isfinite(values).all():
+        rows = values.reshape(n, -1)
+        bad = int(np.argmin(np.isfinite(rows).all(axis=1)))
+        what = "NaN" if np.isnan(rows[bad]).any() else "inf"
+        raise LeRobotFormatError(
+            f"{row_files[bad]}: {what} in {name!r} at episode {table['episode_index'][bad].as_py()}, frame "
+            f"{table['frame_index'][bad].as_py()}; drop that episode (episodes=[...]) or clean the data."
+        )
+    return values
 
 
 def _frames_to_tensordict(table, row_files, columns, key_map, next_done_is) -> tuple[TensorDict, torch.Tensor]:
@@ -241,12 +341,6 @@ def _frames_to_tensordict(table, row_files, columns, key_map, next_done_is) -> t
         if name == "next.done" and name not in key_map:
             ended = values.reshape(n, 1).bool()
             continue
-        if name == "action" and values.is_floating_point() and torch.isnan(values).any():
-            bad = int(torch.isnan(values).reshape(n, -1).any(-1).nonzero()[0])
-            raise LeRobotFormatError(
-                f"{row_files[bad]}: NaN in 'action' at episode {episode[bad]}, frame "
-                f"{table['frame_index'][bad].as_py()}; drop that episode (episodes=[...]) or clean the data."
-            )
         key = feature_to_key(name, key_map)
         td.set(key, values)
         if name == "observation" or name.startswith("observation."):
@@ -283,6 +377,11 @@ def _add_video_refs(td: TensorDict, meta: LeRobotMeta, name: str, table: pa.Tabl
             raise LeRobotFormatError(f"{path} not found (video {name!r} of episode {ep}): re-download the dataset, "
                                      "or load without video (video=False) or without that episode.")
         if str(path) not in file_ids:
+            problem = _mp4_problem(path)
+            if problem:
+                raise LeRobotFormatError(f"{path}: {problem} (video {name!r}, episode {ep}); the file is truncated or "
+                                         "corrupt: re-download the dataset or re-record it, or load without video "
+                                         "(video=False) or without that episode.")
             file_ids[str(path)] = len(meta.video_files)
             meta.video_files.append(path)
         offsets.append((file_ids[str(path)], start, int(e["length"])))
@@ -294,3 +393,31 @@ def _add_video_refs(td: TensorDict, meta: LeRobotMeta, name: str, table: pa.Tabl
     ref = TensorDict({"file": file, "time": time}, batch_size=[len(file)])
     td.set((VIDEO_REF, *key), ref)
     td.set(("next", VIDEO_REF, *key), ref[successor])
+
+
+def _mp4_problem(path: Path) -> str | None:
+    """What is wrong with an mp4's top-level boxes (one running past the end, no ``moov``), or None; reads headers only.
+
+    Files of other containers are not checked here (decoding names their problems).
+    """
+    if path.suffix.lower() != ".mp4":
+        return None
+    size, offset, kinds = path.stat().st_size, 0, set()
+    with path.open("rb") as fh:
+        while offset < size:
+            fh.seek(offset)
+            header = fh.read(16)
+            if len(header) < 8:
+                return f"{size - offset} stray bytes at offset {offset}"
+            box, kind = struct.unpack(">I4s", header[:8])
+            if box == 1 and len(header) == 16:
+                box = struct.unpack(">Q", header[8:])[0]
+            elif box == 0:
+                box = size - offset
+            if box < 8 or not kind.isalnum():
+                return f"no valid mp4 box at offset {offset}"
+            if offset + box > size:
+                return f"its {kind.decode(errors='replace')!r} box ends at byte {offset + box}, past the end ({size})"
+            kinds.add(kind)
+            offset += box
+    return None if b"moov" in kinds else "no 'moov' box (the index of the frames)"
