@@ -2,7 +2,9 @@
 :mod:`.natural_gradient`.
 
 ``ReinforceLoss`` (Williams 1992), ``PPOLoss`` (Schulman et al. 2017), ``TRPOLoss`` (Schulman et al. 2015) and
-``NPGLoss`` (Kakade 2001) read TorchRL's default keys, so they swap with TorchRL's losses in the same loop.
+``NPGLoss`` (Kakade 2001) build on TorchRL's PPO loss base: ``PPOLoss`` and ``ReinforceLoss`` are drop-ins for
+TorchRL's ``ClipPPOLoss`` and ``ReinforceLoss`` (constructor, keys, outputs, composite actions, keyword calls), and
+all four read TorchRL's keys and value estimators, so they swap with TorchRL's losses in the same loop.
 """
 
 from . import functional, natural_gradient

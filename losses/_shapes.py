@@ -8,7 +8,6 @@ what was expected when a shape does not fit.
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
 from torch import Tensor
 from torch import distributions as D
 
@@ -26,19 +25,19 @@ def sum_to_batch(x: Tensor, batch_shape: torch.Size, what: str) -> Tensor:
     return x
 
 
-def as_column(x: Tensor, td: TensorDictBase, what: str) -> Tensor:
+def as_column(x: Tensor, batch_shape: torch.Size, what: str) -> Tensor:
     """``x`` (``[*B]`` or ``[*B, 1]``, ``B`` the data's batch shape) as ``[*B, 1]``; any other shape raises."""
-    if x.shape == td.batch_size:
+    if x.shape == batch_shape:
         x = x.unsqueeze(-1)
-    if x.shape != (*td.batch_size, 1):
+    if x.shape != (*batch_shape, 1):
         raise ValueError(
-            f"{what} must be shaped [*B, 1] or [*B] with B the data's batch shape {tuple(td.batch_size)}; "
+            f"{what} must be shaped [*B, 1] or [*B] with B the data's batch shape {tuple(batch_shape)}; "
             f"got {tuple(x.shape)}"
         )
     return x
 
 
-def entropy_column(dist: D.Distribution, td: TensorDictBase, num_samples: int = 1) -> Tensor:
+def entropy_column(dist: D.Distribution, batch_shape: torch.Size, num_samples: int = 1) -> Tensor:
     """``H[pi(.|s)]`` as ``[*B, 1]``: closed form when the distribution has one (Categorical, Normal), else
     the Monte Carlo estimate ``-log pi(a~|s)`` (TanhNormal), reparameterised when possible."""
     try:
@@ -46,4 +45,4 @@ def entropy_column(dist: D.Distribution, td: TensorDictBase, num_samples: int = 
     except NotImplementedError:
         x = dist.rsample((num_samples,)) if dist.has_rsample else dist.sample((num_samples,))
         ent = -dist.log_prob(x).mean(0)
-    return sum_to_batch(ent, td.batch_size, "entropy").unsqueeze(-1)
+    return sum_to_batch(ent, batch_shape, "entropy").unsqueeze(-1)

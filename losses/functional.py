@@ -48,26 +48,42 @@ def likelihood_ratio(log_prob: Tensor, old_log_prob: Tensor) -> Tensor:
     return (log_prob - old_log_prob).exp()
 
 
-def clipped_surrogate(ratio: Tensor, advantage: Tensor, clip_epsilon: float) -> tuple[Tensor, Tensor]:
+def clipped_surrogate(
+    ratio: Tensor, advantage: Tensor, clip_epsilon: float | Tensor | tuple[float | Tensor, float | Tensor]
+) -> tuple[Tensor, Tensor]:
     """PPO's clipped surrogate objective, per sample (Schulman et al. 2017, eq. 7).
 
     ``L^CLIP_t = min(r_t A_t, clip(r_t, 1 - eps, 1 + eps) A_t)``: a pessimistic (lower) bound on the
     unclipped surrogate ``r_t A_t`` that removes the incentive to move ``r_t`` outside ``[1 - eps, 1 + eps]``.
-    Maximise its mean (the loss is its negative).
+    Maximise its mean (the loss is its negative). A pair ``(eps_low, eps_high)`` clips to
+    ``[1 - eps_low, 1 + eps_high]`` (DAPO's "clip-higher", Yu et al. 2025, eq. 10).
 
     Args:
         ratio: ``r_t`` from :func:`likelihood_ratio`, any shape.
         advantage: ``A_t``, the same shape as ``ratio`` (treated as data: detach it if it carries a graph).
-        clip_epsilon: ``eps`` in (0, 1); the paper's default is 0.2.
+        clip_epsilon: ``eps`` in (0, 1) (the paper's default is 0.2), or ``(eps_low, eps_high)`` with
+            ``0 <= eps_low < 1`` and ``eps_high >= 0``. Tensors (a loss's schedulable buffers) are not validated.
 
     Returns:
         ``(objective, clipped)``: the per-sample objective (shape of ``ratio``) and a boolean mask of the
-        samples whose ratio lies outside ``[1 - eps, 1 + eps]`` (its mean is the usual ``clip_fraction``).
+        samples whose ratio lies outside the clip range (its mean is the usual ``clip_fraction``).
     """
     _same_shape("ratio", ratio, "advantage", advantage)
-    if not 0.0 < float(clip_epsilon) < 1.0:
-        raise ValueError(f"clip_epsilon must lie in (0, 1) (the paper uses 0.2); got {clip_epsilon}")
-    clipped_ratio = ratio.clamp(1.0 - clip_epsilon, 1.0 + clip_epsilon)
+    if isinstance(clip_epsilon, (tuple, list)):
+        if len(clip_epsilon) != 2:
+            raise ValueError(f"clip_epsilon must be a float or a pair (eps_low, eps_high); got {clip_epsilon}")
+        low, high = clip_epsilon
+        if not isinstance(low, Tensor) and not 0.0 <= float(low) < 1.0:
+            raise ValueError(f"eps_low must lie in [0, 1) (so that 1 - eps_low > 0); got {low}")
+        if not isinstance(high, Tensor) and not float(high) >= 0.0:
+            raise ValueError(f"eps_high must be >= 0; got {high}")
+    else:
+        if not isinstance(clip_epsilon, Tensor) and not 0.0 < float(clip_epsilon) < 1.0:
+            raise ValueError(f"clip_epsilon must lie in (0, 1) (the paper uses 0.2); got {clip_epsilon}")
+        low = high = clip_epsilon
+    if isinstance(low, Tensor) or isinstance(high, Tensor):  # clamp takes two tensors or two numbers
+        low, high = (torch.as_tensor(e, dtype=ratio.dtype, device=ratio.device) for e in (low, high))
+    clipped_ratio = ratio.clamp(1.0 - low, 1.0 + high)
     objective = torch.minimum(ratio * advantage, clipped_ratio * advantage)
     return objective, (clipped_ratio != ratio).detach()
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, dispatch
 
 from ._base import PolicyGradientLossBase
 from ._trust_region import _DOC_COMMON, _critic_loss, _forward, _NaturalGradientProblem, _out_keys, _validate
@@ -45,7 +45,9 @@ class NPGLoss(PolicyGradientLossBase):
         normalize_advantage: bool = False,
         kl_samples: int = 16,
         functional: bool = True,
-        reduction: str = "mean",
+        reduction: str | None = None,
+        device: torch.device | str | None = None,
+        separate_losses: bool = False,
     ) -> None:
         _validate("step_size", step_size, damping, cg_iters, cg_residual_tol, kl_samples)
         super().__init__(
@@ -56,6 +58,8 @@ class NPGLoss(PolicyGradientLossBase):
             normalize_advantage=normalize_advantage,
             functional=functional,
             reduction=reduction,
+            device=device,
+            separate_losses=separate_losses,
         )
         self.step_size, self.damping = float(step_size), float(damping)
         self.cg_iters, self.cg_residual_tol = int(cg_iters), float(cg_residual_tol)
@@ -67,10 +71,11 @@ class NPGLoss(PolicyGradientLossBase):
 
     @out_keys.setter
     def out_keys(self, values):
-        pass
+        self._out_keys = values
 
     critic_loss = _critic_loss
 
+    @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         return _forward(self, tensordict)
 

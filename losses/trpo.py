@@ -13,7 +13,7 @@ import math
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, dispatch
 
 from ._base import PolicyGradientLossBase
 from ._trust_region import _DOC_COMMON, _critic_loss, _forward, _NaturalGradientProblem, _out_keys, _validate
@@ -74,7 +74,9 @@ class TRPOLoss(PolicyGradientLossBase):
         kl_direction: str = "old_new",
         kl_action_reduction: str = "sum",
         functional: bool = True,
-        reduction: str = "mean",
+        reduction: str | None = None,
+        device: torch.device | str | None = None,
+        separate_losses: bool = False,
     ) -> None:
         _validate("delta", delta, damping, cg_iters, cg_residual_tol, kl_samples)
         if not 0.0 < backtrack_ratio < 1.0:
@@ -95,6 +97,8 @@ class TRPOLoss(PolicyGradientLossBase):
             normalize_advantage=normalize_advantage,
             functional=functional,
             reduction=reduction,
+            device=device,
+            separate_losses=separate_losses,
         )
         self.delta, self.damping = float(delta), float(damping)
         self.cg_iters, self.cg_residual_tol = int(cg_iters), float(cg_residual_tol)
@@ -109,8 +113,9 @@ class TRPOLoss(PolicyGradientLossBase):
 
     @out_keys.setter
     def out_keys(self, values):
-        pass
+        self._out_keys = values
 
+    @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         return _forward(self, tensordict)
 

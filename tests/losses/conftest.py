@@ -55,3 +55,36 @@ def perturb_(module, scale: float = 0.3, seed: int = 1) -> None:
 @pytest.fixture
 def builders():
     return {"actor": make_actor, "critic": make_critic, "batch": make_batch, "perturb": perturb_}
+
+
+def make_composite_actor(obs_dim: int = 3, n_cat: int = 3, act_dim: int = 2, hidden: int = 8):
+    """A two-head policy: a Categorical head ``("action", "discrete")`` and an IndependentNormal head
+    ``("action", "continuous")`` in one ``CompositeDistribution``, with per-head log-probs."""
+    from tensordict.nn import (
+        CompositeDistribution,
+        InteractionType,
+        ProbabilisticTensorDictModule,
+        ProbabilisticTensorDictSequential,
+    )
+
+    class Heads(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.Tanh(), nn.Linear(hidden, n_cat + 2 * act_dim))
+
+        def forward(self, obs):
+            out = self.net(obs)
+            logits, loc, scale = out.split([n_cat, act_dim, act_dim], -1)
+            return logits, loc, nn.functional.softplus(scale) + 0.05
+
+    params = TensorDictModule(Heads(), in_keys=["observation"], out_keys=[
+        ("params", "discrete", "logits"), ("params", "continuous", "loc"), ("params", "continuous", "scale")])
+    heads = ProbabilisticTensorDictModule(
+        in_keys=["params"], out_keys=[("action", "discrete"), ("action", "continuous")],
+        distribution_class=CompositeDistribution,
+        distribution_kwargs={"distribution_map": {"discrete": torch.distributions.Categorical,
+                                                  "continuous": IndependentNormal},
+                             "name_map": {"discrete": ("action", "discrete"), "continuous": ("action", "continuous")}},
+        return_log_prob=True, default_interaction_type=InteractionType.RANDOM,
+    )  # fmt: skip
+    return ProbabilisticTensorDictSequential(params, heads)

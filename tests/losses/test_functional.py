@@ -145,3 +145,18 @@ def test_standardize_and_explained_variance():
     torch.testing.assert_close(explained_variance(torch.full_like(target, 2.5), target), torch.tensor([0.0]))
     with pytest.raises(ValueError, match="two elements"):
         standardize(torch.ones(1))
+
+
+def test_clipped_surrogate_asymmetric_range_clips_each_side_by_its_own_epsilon():
+    ratio = torch.tensor([0.5, 0.95, 1.2, 1.5])
+    obj, clipped = clipped_surrogate(ratio, torch.ones(4), (0.1, 0.3))  # A > 0: min(r, clip(r, 0.9, 1.3))
+    torch.testing.assert_close(obj, torch.tensor([0.5, 0.95, 1.2, 1.3]))
+    assert clipped.tolist() == [True, False, False, True]
+    obj, _ = clipped_surrogate(ratio, -torch.ones(4), (0.1, 0.3))  # A < 0: min(-r, -clip(r)) = -max(r, clip(r))
+    torch.testing.assert_close(obj, -torch.tensor([0.9, 0.95, 1.2, 1.5]))
+    bounds = (torch.tensor(0.1), torch.tensor(0.3))  # a loss's buffers
+    torch.testing.assert_close(clipped_surrogate(ratio, torch.ones(4), bounds)[0], torch.tensor([0.5, 0.95, 1.2, 1.3]))
+    with pytest.raises(ValueError, match="eps_low"):
+        clipped_surrogate(ratio, torch.ones(4), (1.0, 0.2))
+    with pytest.raises(ValueError, match="pair"):
+        clipped_surrogate(ratio, torch.ones(4), (0.1, 0.2, 0.3))

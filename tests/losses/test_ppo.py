@@ -34,7 +34,7 @@ def test_equals_clip_ppo_loss(builders, kind, device, normalize):
     assert 0.05 < b["clip_fraction"] < 0.95, "the test batch must exercise both branches of the clip"
     for key in SHARED + ["entropy", "loss_entropy"]:
         torch.testing.assert_close(a[key], b[key].reshape(a[key].shape), msg=key)
-    torch.testing.assert_close(a["explained_variance"], b["explained_variance"].mean())
+    torch.testing.assert_close(a["explained_variance"], b["explained_variance"])  # TorchRL's shape, [1]
     for ga, gb in zip(_grads(a["loss_objective"], actor), _grads(b["loss_objective"], actor), strict=True):
         torch.testing.assert_close(ga, gb)
 
@@ -46,7 +46,7 @@ def test_equals_clip_ppo_loss_for_a_tanh_normal_actor(builders):
     assert 0.05 < b["clip_fraction"] < 0.95
     for key in SHARED:
         torch.testing.assert_close(a[key], b[key], msg=key)
-    assert "loss_entropy" not in a.keys() and torch.isfinite(a["entropy"])
+    assert "loss_entropy" not in a.keys() and "entropy" not in a.keys()  # as TorchRL: no entropy without the bonus
 
 
 def test_equals_clip_ppo_loss_when_both_run_gae(builders):

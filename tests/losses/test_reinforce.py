@@ -87,7 +87,7 @@ def _estimate(baseline: bool, batches: int, episodes: int):
         critic = ValueOperator(nn.Linear(S, 1).double(), in_keys=["observation"])
     loss = ReinforceLoss(actor, critic, gamma=1.0, reduction="none")
     td, episode_id = _episodes(mdp, torch.softmax(theta, -1), batches * episodes, torch.Generator().manual_seed(2))
-    per_step = loss(td)["loss_objective"]  # -log pi(a_t|s_t) (G_t - b(s_t)), one entry per step
+    per_step = loss(td)["loss_actor"]  # -log pi(a_t|s_t) (G_t - b(s_t)), one entry per step
     group = episode_id // episodes  # independent batches of `episodes` episodes each
     sums = torch.zeros(batches, dtype=per_step.dtype).index_add(0, group, per_step)
     weight = actor.module[0].module.weight
@@ -141,13 +141,13 @@ def test_losses_hand_computed_on_two_episodes():
     with torch.no_grad():
         log_pi = torch.log_softmax(actor.module[0].module(td["observation"]), -1).gather(-1, td["action"][:, None])
         v = critic.module(td["observation"])
-    out = ReinforceLoss(actor, critic, gamma=0.5)(td)
-    torch.testing.assert_close(out["loss_objective"], (-log_pi * (g - v)).mean())
-    torch.testing.assert_close(out["loss_critic"], (v - g).pow(2).mean())
+    out = ReinforceLoss(actor, critic, gamma=0.5, loss_critic_type="l2")(td)
+    torch.testing.assert_close(out["loss_actor"], (-log_pi * (g - v)).mean())
+    torch.testing.assert_close(out["loss_value"], (v - g).pow(2).mean())
     torch.testing.assert_close(out["return_mean"], g.mean())
     plain = ReinforceLoss(actor, gamma=0.5)(td)
-    torch.testing.assert_close(plain["loss_objective"], (-log_pi * g).mean())
-    assert "loss_critic" not in plain.keys()
+    torch.testing.assert_close(plain["loss_actor"], (-log_pi * g).mean())
+    assert "loss_value" not in plain.keys()
 
 
 def test_td1_estimator_gives_the_monte_carlo_advantage_on_complete_episodes():
@@ -155,7 +155,7 @@ def test_td1_estimator_gives_the_monte_carlo_advantage_on_complete_episodes():
     td = _two_episodes()
     mc = ReinforceLoss(actor, critic, gamma=0.9)(td)
     td1 = ReinforceLoss(actor, critic, gamma=0.9).make_value_estimator(ValueEstimators.TD1)(td)
-    for key in ("loss_objective", "loss_critic", "return_mean"):
+    for key in ("loss_actor", "loss_value", "return_mean"):
         torch.testing.assert_close(mc[key], td1[key], msg=key)
 
 
@@ -170,7 +170,7 @@ def test_set_keys_renaming_end_to_end():
         loss(renamed)
     loss.set_keys(action="act", reward="rew", done="fin")
     out = loss(renamed)
-    for key in ("loss_objective", "loss_critic"):
+    for key in ("loss_actor", "loss_value"):
         torch.testing.assert_close(out[key], plain[key], msg=key)
 
 
