@@ -61,14 +61,18 @@ def record(env: EnvBase, policy, root, episodes: int, *, task: str = "", fps: in
     """Roll ``policy`` out in ``env`` through a TorchRL :class:`~torchrl.collectors.Collector` and write the
     first ``episodes`` complete episodes as a LeRobot v3.0 dataset at ``root``.
 
+    Each episode is durable once written; an exception or Ctrl-C finalizes the finished ones (see
+    :class:`LeRobotWriter`). With ``resume=True`` (in ``writer_kwargs``) the episodes already at ``root`` count:
+    it records until ``root`` holds ``episodes`` in all.
+
     Args:
         env: a TorchRL env (batched envs are split per sub-env); its episodes must end (``("next", "done")``).
         policy: a TensorDictModule or callable on TensorDicts; ``None`` samples random actions.
-        episodes: how many complete episodes to write.
+        episodes: how many complete episodes to write (in all, with ``resume=True``).
         task: the task string stored with every frame.
         fps: frame rate; default the gym env's ``metadata["render_fps"]``.
         frames_per_batch: the collector's batch size.
-        key_map, writer_kwargs: passed to :class:`LeRobotWriter`.
+        key_map, writer_kwargs: passed to :class:`LeRobotWriter` (``overwrite``, ``resume``, ``robot_type``...).
     """
     if episodes <= 0:
         raise ValueError(f"episodes must be positive, got {episodes}")
@@ -76,25 +80,28 @@ def record(env: EnvBase, policy, root, episodes: int, *, task: str = "", fps: in
 
     fps = fps if fps is not None else _env_fps(env)
     writer = LeRobotWriter(root, fps=fps, key_map=key_map, **writer_kwargs)
+    written = len(writer.episodes)
+    if written >= episodes:
+        return writer.finalize()
     collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=-1)
     partial: dict[int, list[TensorDictBase]] = {}
-    written = 0
-    try:
-        for batch in collector:
-            rows = batch.reshape(-1, batch.shape[-1]) if batch.ndim > 1 else batch.unsqueeze(0)
-            for row in rows:
-                for piece in split_episodes(row):
-                    traj = int(piece.get(("collector", "traj_ids"))[0])
-                    partial.setdefault(traj, []).append(piece)
-                    if not bool(piece.get(("next", "done"))[-1].any()):
-                        continue
-                    episode = torch.cat(partial.pop(traj)).exclude("collector")
-                    writer.add_episode(episode, task)
-                    written += 1
-                    if written == episodes:
-                        return writer.finalize()
-    finally:
-        collector.shutdown()
+    with writer:
+        try:
+            for batch in collector:
+                rows = batch.reshape(-1, batch.shape[-1]) if batch.ndim > 1 else batch.unsqueeze(0)
+                for row in rows:
+                    for piece in split_episodes(row):
+                        traj = int(piece.get(("collector", "traj_ids"))[0])
+                        partial.setdefault(traj, []).append(piece)
+                        if not bool(piece.get(("next", "done"))[-1].any()):
+                            continue
+                        episode = torch.cat(partial.pop(traj)).exclude("collector")
+                        writer.add_episode(episode, task)
+                        written += 1
+                        if written == episodes:
+                            return writer.finalize()
+        finally:
+            collector.shutdown()
     raise RuntimeError("the collector stopped before enough episodes ended")  # pragma: no cover
 
 

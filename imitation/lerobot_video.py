@@ -15,6 +15,8 @@ import torch
 from tensordict import NonTensorStack, TensorDictBase
 from torchrl.envs import Transform
 
+from .lerobot_format import LeRobotFormatError
+
 VIDEO_REF = "video_ref"
 
 
@@ -31,26 +33,37 @@ def require_av():
 
 
 def decode_frames(path: Path, times: np.ndarray, fps: float) -> np.ndarray:
-    """Frames of ``path`` at ``times`` (seconds) as ``uint8 [n, H, W, 3]``; each must lie within half a frame."""
+    """Frames of ``path`` at ``times`` (seconds) as ``uint8 [n, H, W, 3]``; each must lie within half a frame.
+
+    A file that PyAV cannot read, or that lacks a frame, raises :class:`LeRobotFormatError` naming the path.
+    """
     av = require_av()
     tol = 0.5 / fps
     out: list = [None] * len(times)
-    with av.open(str(path)) as container:
-        stream = container.streams.video[0]
-        frames, frame, frame_t = None, None, -np.inf
-        for i in np.argsort(times, kind="stable"):
-            t = float(times[i])
-            if frames is None or t < frame_t - tol or t > frame_t + 2.0:
-                container.seek(max(int(t / stream.time_base), 0), stream=stream, backward=True)
-                frames, frame, frame_t = container.decode(stream), None, -np.inf
-            while frame is None or frame_t < t - tol:
-                frame = next(frames, None)
-                if frame is None:
-                    raise ValueError(f"{path}: no frame at {t:.4f} s (the video ends earlier); the file is truncated.")
-                frame_t = float(frame.pts * stream.time_base)
-            if abs(frame_t - t) > tol:
-                raise ValueError(f"{path}: no frame within {tol:.4f} s of {t:.4f} s (nearest {frame_t:.4f} s).")
-            out[i] = frame.to_ndarray(format="rgb24")
+    try:
+        with av.open(str(path)) as container:
+            if not container.streams.video:
+                raise LeRobotFormatError(f"{path}: holds no video stream.")
+            stream = container.streams.video[0]
+            frames, frame, frame_t = None, None, -np.inf
+            for i in np.argsort(times, kind="stable"):
+                t = float(times[i])
+                if frames is None or t < frame_t - tol or t > frame_t + 2.0:
+                    container.seek(max(int(t / stream.time_base), 0), stream=stream, backward=True)
+                    frames, frame, frame_t = container.decode(stream), None, -np.inf
+                while frame is None or frame_t < t - tol:
+                    frame = next(frames, None)
+                    if frame is None:
+                        raise LeRobotFormatError(f"{path}: no frame at {t:.4f} s (the video ends earlier); the file "
+                                                 "is truncated.")
+                    frame_t = float(frame.pts * stream.time_base)
+                if abs(frame_t - t) > tol:
+                    raise LeRobotFormatError(f"{path}: no frame within {tol:.4f} s of {t:.4f} s (nearest "
+                                             f"{frame_t:.4f} s).")
+                out[i] = frame.to_ndarray(format="rgb24")
+    except av.error.FFmpegError as err:
+        raise LeRobotFormatError(f"{path}: PyAV cannot decode it ({type(err).__name__}: {err}); the file is truncated "
+                                 "or corrupt.") from err
     return np.stack(out)
 
 
@@ -83,20 +96,27 @@ class LeRobotFrames(Transform):
                 ref = (*prefix, VIDEO_REF, *key)
                 if ref not in tensordict.keys(include_nested=True):
                     continue
-                tensordict.set((*prefix, *key), self._decode(tensordict.get(ref)))
+                tensordict.set((*prefix, *key), self._decode(tensordict.get(ref), key, tensordict.get("episode", None)))
         if VIDEO_REF in tensordict.keys():
             tensordict = tensordict.exclude(VIDEO_REF, ("next", VIDEO_REF))
         return tensordict
 
     _call = forward
 
-    def _decode(self, ref: TensorDictBase) -> torch.Tensor:
+    def _decode(self, ref: TensorDictBase, key: tuple, episode: torch.Tensor | None = None) -> torch.Tensor:
         shape = ref.batch_size
         files, times = ref["file"].reshape(-1).cpu().numpy(), ref["time"].reshape(-1).cpu().numpy()
         frames = None
         for f in np.unique(files):
             rows = np.nonzero(files == f)[0]
-            decoded = decode_frames(self.video_files[int(f)], times[rows], self.fps)
+            try:
+                decoded = decode_frames(self.video_files[int(f)], times[rows], self.fps)
+            except LeRobotFormatError as err:
+                eps = "?" if episode is None else sorted(set(episode.reshape(-1).cpu().numpy()[rows].tolist()))
+                raise LeRobotFormatError(
+                    f"video {key} of episodes {eps}: {err} Re-download the dataset or re-record those episodes; or "
+                    "load without video (video=False) or without those episodes (episodes=[...])."
+                ) from err
             if frames is None:
                 frames = np.empty((len(files), *decoded.shape[1:]), np.uint8)
             frames[rows] = decoded
@@ -147,3 +167,32 @@ def probe_video_info(path: Path) -> dict:
             "video.channels": 3,
             "has_audio": len(container.streams.audio) > 0,
         }
+
+
+def concat_videos(out, parts: list[tuple[Path, int]], fps: int) -> None:
+    """Write to ``out`` (an mp4) the first ``n`` frames of each ``(path, n)`` in ``parts``, one after the other.
+
+    Remuxes the packets (no re-encoding): every part must hold the same codec parameters (the writer's h264
+    encodes at one size do), and each part's packets are shifted by the frames before it (``n / fps`` seconds).
+    """
+    av = require_av()
+    offset = Fraction(0)
+    with av.open(str(out), mode="w", format="mp4") as output:
+        stream = None
+        for path, n in parts:
+            end = Fraction(n, fps) - Fraction(1, 2 * fps)  # frames at or after n / fps belong to no committed episode
+            with av.open(str(path)) as source:
+                src = source.streams.video[0]
+                if stream is None:
+                    stream = output.add_stream_from_template(src)
+                base = src.time_base
+                shift = round(offset / base)
+                for packet in source.demux(src):
+                    if packet.dts is None or packet.pts is None:  # the demuxer's end-of-stream flush packet
+                        continue
+                    if packet.pts * base > end:
+                        continue
+                    packet.pts, packet.dts = packet.pts + shift, packet.dts + shift
+                    packet.stream = stream
+                    output.mux(packet)
+            offset += Fraction(n, fps)

@@ -7,6 +7,9 @@ executed one, as in a teleoperated recording). Observations are ``concat(observa
 to report frames, episodes, returns and successes (CSV log and a per-episode PNG).
 
     rlblocks run record --env FetchReach-v4 --episodes 20 --noise 0.1 --dataset outputs/record/reach
+
+Every finished episode is durable: after a crash, Ctrl-C or ``kill -9``, ``--resume true`` continues the recording
+up to ``--episodes`` in all (it also appends to a finished dataset).
 """
 
 from __future__ import annotations
@@ -30,7 +33,10 @@ class Config:
     noise: float = field(default=0.1, metadata={"help": "std of the Gaussian noise on the expert's actions"})
     task: str = field(default="reach the goal", metadata={"help": "task string stored with every frame"})
     dataset: str = field(default="", metadata={"help": "dataset folder (default OUT_DIR/dataset)"})
-    overwrite: bool = field(default=False, metadata={"help": "replace an existing dataset folder"})
+    overwrite: bool = field(default=False, metadata={"help": "replace an existing dataset (kept until the new one "
+                                                              "is finished)"})
+    resume: bool = field(default=False, metadata={"help": "continue an interrupted recording (or append to a "
+                                                           "finished one) up to --episodes in all"})
     frames_per_batch: int = field(default=50, metadata={"help": "collector batch size (one FetchReach episode)"})
     seed: int = field(default=0, metadata={"help": "random seed (env and noise)"})
     out_dir: str = field(default="outputs/record", metadata={"help": "CSV log and PNG"})
@@ -47,44 +53,68 @@ def make_expert(env, env_id: str):
     raise SystemExit(f"--env must be a FetchReach or PointMaze id (a scripted expert exists for those); got {env_id!r}")
 
 
+def check_flags(episodes: int, noise: float, frames_per_batch: int) -> None:
+    """Refuse bad numeric flags with a one-line message (SystemExit)."""
+    for flag, ok, value, want in (("--episodes", episodes > 0, episodes, "> 0"), ("--noise", noise >= 0, noise, ">= 0"),
+                                  ("--frames-per-batch", frames_per_batch > 0, frames_per_batch, "> 0")):
+        if not ok:
+            raise SystemExit(f"{flag} must be {want}; got {value}")
+
+
 def record_demos(root, *, env_id: str = "FetchReach-v4", episodes: int = 20, noise: float = 0.1,
                  task: str = "reach the goal", seed: int = 0, frames_per_batch: int = 50,
-                 overwrite: bool = False) -> Path:
-    """Write ``episodes`` expert episodes on ``env_id`` (action noise ``noise``) as a LeRobot dataset at ``root``."""
+                 overwrite: bool = False, resume: bool = False) -> Path:
+    """Write ``episodes`` expert episodes on ``env_id`` (action noise ``noise``) as a LeRobot dataset at ``root``.
+
+    ``resume`` continues an interrupted recording (or appends to a finished one) until ``root`` holds ``episodes``;
+    the env and the noise are then seeded with ``seed`` plus the episodes already there, so no episode repeats.
+    """
     from tensordict.nn import TensorDictSequential
     from torchrl.modules import AdditiveGaussianModule
 
     from rlblocks.envs.goal_env import make_goal_env
     from rlblocks.imitation import record
+    from rlblocks.imitation.lerobot_write import is_lerobot_dataset, written_episodes
 
-    if episodes <= 0 or noise < 0:
-        raise SystemExit(f"--episodes must be positive and --noise >= 0; got {episodes}, {noise}")
+    check_flags(episodes, noise, frames_per_batch)
     root = Path(root)
+    if overwrite and resume:
+        raise SystemExit("--overwrite true and --resume true exclude each other: replace the dataset or continue it")
     if root.exists() and any(root.iterdir()):
-        if not overwrite:
-            raise SystemExit(f"{root} exists and is not empty; pass --overwrite true or another --dataset")
-    torch.manual_seed(seed)
-    env = make_goal_env(env_id, seed=seed)
+        if not (overwrite or resume):
+            raise SystemExit(f"{root} exists and is not empty; pass --resume true to continue it (up to --episodes in "
+                             "all), --overwrite true to replace it, or another --dataset")
+        if not is_lerobot_dataset(root):
+            raise SystemExit(f"{root} is not a LeRobot dataset nor an unfinished recording; --overwrite and --resume "
+                             "take only those: pass another --dataset")
+    done = written_episodes(root) if resume else 0
+    torch.manual_seed(seed + done)
+    env = make_goal_env(env_id, seed=seed + done)
     policy = make_expert(env, env_id)
     if noise > 0:
         policy = TensorDictSequential(
             policy, AdditiveGaussianModule(env.action_spec, sigma_init=float(noise), sigma_end=float(noise))
         )
     robot = "fetch" if "Fetch" in env_id else "point"
-    out = record(env, policy, root, episodes, task=task, frames_per_batch=frames_per_batch, robot_type=robot,
-                 overwrite=True)
-    env.close()
+    try:
+        out = record(env, policy, root, episodes, task=task, frames_per_batch=frames_per_batch,
+                     robot_type=robot, overwrite=overwrite, resume=resume)
+    except (FileExistsError, ValueError) as err:  # e.g. a dataset of another fps or features: say why, no traceback
+        raise SystemExit(f"{root}: {err}") from err
+    finally:
+        env.close()
     return out
 
 
 def main(argv=None, prog: str = "record", defaults: dict | None = None) -> dict:
     cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
+    check_flags(cfg.episodes, cfg.noise, cfg.frames_per_batch)
     seed_everything(cfg.seed)
     out = Path(cfg.out_dir)
     root = Path(cfg.dataset) if cfg.dataset else out / "dataset"
     start = time.perf_counter()
     record_demos(root, env_id=cfg.env, episodes=cfg.episodes, noise=cfg.noise, task=cfg.task, seed=cfg.seed,
-                 frames_per_batch=cfg.frames_per_batch, overwrite=cfg.overwrite)
+                 frames_per_batch=cfg.frames_per_batch, overwrite=cfg.overwrite, resume=cfg.resume)
     seconds = time.perf_counter() - start
 
     from torchrl.record.loggers import CSVLogger
