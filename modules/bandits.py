@@ -30,9 +30,18 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
+from .._native import arm_index_error
 from . import count_kernels
 
-__all__ = ["BanditAgent", "EpsilonGreedy", "UCB1"]
+__all__ = ["BanditAgent", "EpsilonGreedy", "UCB1", "check_arm_dtype"]
+
+
+def check_arm_dtype(action: Tensor) -> None:
+    """Raise unless ``action`` holds integer arm indices (a float or bool arm would be truncated to one)."""
+    dtype = action.dtype
+    if dtype.is_floating_point or dtype.is_complex or dtype == torch.bool:
+        raise ValueError(f"actions must be integer arm indices (int64, as select returns); got dtype {dtype}: cast "
+                         "whole-number arms with .long(), nothing is rounded here")
 
 
 @dataclass
@@ -51,9 +60,10 @@ class BanditAgent(TensorDictModuleBase):
     ``reset``/``observe`` for extra state. ``uses_context`` agents read the context key in ``forward``/``update``.
 
     ``fused=True`` runs the one-step ``observe`` on CPU (and ``UCB1.select`` with ``ties="first"``) as C++ kernels
-    (``count_kernels``: built on first use, ~30 s once per machine, with Linux, a C++ compiler and ninja). The fused
-    observe also rejects non-finite rewards and arms outside ``[0, K)``; multi-step ``[*B, T]`` updates and other
-    devices take the tensor path.
+    (``count_kernels``: built on first use, ~30 s once per machine, with Linux, a C++ compiler and ninja);
+    multi-step ``[*B, T]`` updates and other devices take the tensor path. Both refuse, with the same words and
+    before writing anything, a float arm, an arm outside ``[0, K)``, a non-finite reward and one outside
+    ``reward_bounds`` (the tensor path: two ``aminmax`` and one host read per update).
     """
 
     uses_context = False
@@ -148,6 +158,7 @@ class BanditAgent(TensorDictModuleBase):
         if shape[: len(b)] != b or len(shape) > len(b) + 1 or reward.shape != shape:
             raise ValueError(f"observe takes action and reward both shaped [*B] = {tuple(b)} (one step) or [*B, T] "
                              f"(T steps); got action {tuple(shape)}, reward {tuple(reward.shape)}")
+        check_arm_dtype(action)
         counts = self._buffers["counts"]
         a = action if action.dtype == torch.int64 and action.device == counts.device else \
             action.to(counts.device, torch.int64)
@@ -158,20 +169,77 @@ class BanditAgent(TensorDictModuleBase):
 
     def observe(self, action: Tensor, reward: Tensor, context: Tensor | None = None) -> None:
         """Record rewards: ``n_a += 1``, ``S_a += r`` for each (action, reward) pair, ``[*B]`` or ``[*B, T]``; the
-        rounds observed so far, ``t = sum_a n_a`` (equal across instances), are the int ``plays``. With
-        ``fused=True`` a one-step update on CPU is one C++ call that also rejects non-finite rewards."""
-        if self.fused and self._observe_fused(action, reward):
-            return
-        self._check_rewards(reward)
-        self._count(*self._check_step(action, reward)[1:])
+        rounds observed so far, ``t = sum_a n_a`` (equal across instances), are the int ``plays``. Arms must be
+        integers in ``[0, K)`` and rewards finite (and within ``reward_bounds``): otherwise a ``ValueError`` names the
+        first bad entry and nothing is written. With ``fused=True`` a one-step update on CPU is one C++ call that
+        makes the same checks."""
+        if self.fused:
+            check_arm_dtype(action)  # the kernel itself would convert a float arm
+            if self._observe_fused(action, reward):
+                return
+        a, index, r = self._check_step(action, reward)
+        self._check_entries(a, r)
+        self._count(index, r)
 
-    def _check_rewards(self, reward: Tensor) -> None:
-        """The tensor path's check of ``reward_bounds`` (one sync); the fused kernel checks them itself."""
-        if self.reward_bounds is not None:
-            lo, hi = torch.stack(torch.aminmax(torch.as_tensor(reward).detach())).tolist()
-            if lo < self.reward_bounds[0] or hi > self.reward_bounds[1]:
-                raise ValueError(f"{type(self).__name__} needs rewards in {list(self.reward_bounds)}; got [{lo}, {hi}]"
-                                 f"{self._bounds_hint}")
+    def _check_entries(self, a: Tensor, r: Tensor, x: Tensor | None = None) -> None:
+        """Raise (as the fused kernel does) on an arm outside ``[0, K)``, a non-finite reward or one outside
+        ``reward_bounds`` (and, given contexts ``x``, a non-finite context): one ``aminmax`` over the arms, one over
+        the rewards (and ``max |x|``), read in one transfer."""
+        if a.numel() == 0:
+            return
+        (a_lo, a_hi), (r_lo, r_hi) = torch.aminmax(a), torch.aminmax(r)
+        x_max = None if x is None else x.abs().amax().to(r.dtype)
+        if a.device.type == "cpu":  # reading a CPU scalar is no sync; a few reads beat one stack + tolist here
+            a_lo, a_hi, r_lo, r_hi = a_lo.item(), a_hi.item(), r_lo.item(), r_hi.item()
+            x_max = 0.0 if x_max is None else x_max.item()
+        else:  # one device-to-host transfer
+            stats = [a_lo.to(r.dtype), a_hi.to(r.dtype), r_lo, r_hi] + ([] if x_max is None else [x_max])
+            a_lo, a_hi, r_lo, r_hi, *x_max = torch.stack(stats).tolist()
+            x_max = x_max[0] if x_max else 0.0
+        lo, hi = self.reward_bounds if self.reward_bounds is not None else (-math.inf, math.inf)
+        # NaN fails every comparison; +-inf fails them unless a bound is infinite, hence the isfinite
+        entries_ok = 0 <= a_lo and a_hi < self.num_arms and lo <= r_lo and r_hi <= hi and math.isfinite(r_lo) \
+            and math.isfinite(r_hi)
+        if entries_ok and math.isfinite(x_max):
+            return
+        raise self._entry_error(a, r) if not entries_ok else self._context_error(x)
+
+    def _context_error(self, x: Tensor) -> ValueError:
+        """The error for the first non-finite entry of contexts ``x [*B, d]`` or ``[*B, T, d]``."""
+        b, d = tuple(self.batch_size), x.shape[-1]
+        flat = x.reshape(-1)
+        i = int((~torch.isfinite(flat)).nonzero()[0, 0])
+        row, feature = divmod(i, d)
+        if x.ndim == len(b) + 1:
+            where = f"instance {row} (flat index into batch_size {b})"
+        else:
+            steps = x.shape[-2]
+            where = f"instance {row // steps} (flat index into batch_size {b}), step {row % steps} of T={steps}"
+        return ValueError(f"context entry {float(flat[i])} at {where}, feature {feature} is not finite: "
+                          f"{type(self).__name__} needs finite contexts; check or normalise the observation "
+                          f"(key {self._keys.observation!r})")
+
+    def _entry_error(self, a: Tensor, r: Tensor) -> ValueError:
+        """The error for the first bad (arm, reward) entry, worded as ``count_kernels.observe_counts`` words it."""
+        k, b = self.num_arms, tuple(self.batch_size)
+        lo, hi = self.reward_bounds if self.reward_bounds is not None else (-math.inf, math.inf)
+        r = r.reshape(a.shape)
+        bad = (a < 0) | (a >= k) | ~torch.isfinite(r) | ~((r >= lo) & (r <= hi))
+        row = int(bad.reshape(-1).nonzero()[0, 0])
+        arm, value = int(a.reshape(-1)[row]), float(r.reshape(-1)[row])
+        if a.ndim == len(b):  # one step: the fused kernel's words
+            where = f"instance {row} (flat index into batch_size {b})"
+            if not 0 <= arm < k:
+                return arm_index_error(a, row, k, b)
+        else:
+            steps = a.shape[-1]
+            where = f"instance {row // steps} (flat index into batch_size {b}), step {row % steps} of T={steps}"
+            if not 0 <= arm < k:
+                return ValueError(f"action {arm} at {where} is not an arm index in [0, {k})")
+        if self.reward_bounds is not None and math.isfinite(value):
+            return ValueError(f"reward {value} at {where} lies outside [{lo}, {hi}], which this agent needs"
+                              f"{self._bounds_hint}")
+        return ValueError(f"reward {value} at {where} is not finite: check the environment's reward")
 
     def _observe_fused(self, action: Tensor, reward: Tensor) -> bool:
         """One step ``[*B]`` through ``count_kernels.observe_counts``; False (nothing done) where it does not apply."""

@@ -127,13 +127,18 @@ class LinUCB(BanditAgent):
         self.b.zero_()
         self._scored = None
 
-    def _check_context(self, context: Tensor | None, lead: tuple[int, ...]) -> Tensor:
+    def _check_context(self, context: Tensor | None, lead: tuple[int, ...], finite: bool = True) -> Tensor:
+        """``context`` shaped ``[*lead, d]`` in the state's dtype and device; ``finite``: refuse a NaN / inf entry
+        (one sync; ``observe`` folds this check into its own)."""
         if context is None or tuple(context.shape) != (*lead, self.dim):
             got = None if context is None else tuple(context.shape)
             raise ValueError(f"LinUCB needs the context shaped {(*lead, self.dim)} ([*B, d], or [*B, T, d] in "
                              f"observe/update); got {got}")
         stats = self._buffers["stats"]
-        return context.to(stats.device, stats.dtype)
+        x = context.to(stats.device, stats.dtype)
+        if finite and not bool(torch.isfinite(x).all()):
+            raise self._context_error(x)
+        return x
 
     def _flat(self) -> tuple[Tensor, Tensor]:
         buf, n, k, d = self._buffers, self.counts[..., 0].numel(), self.num_arms, self.dim
@@ -158,9 +163,13 @@ class LinUCB(BanditAgent):
 
     def observe(self, action: Tensor, reward: Tensor, context: Tensor | None = None) -> None:
         """Rank-one updates of the chosen arms; ``[*B]`` actions with ``[*B, d]`` contexts, or ``[*B, T]`` with
-        ``[*B, T, d]`` applied in time order."""
+        ``[*B, T, d]`` applied in time order. A bad arm, a non-finite reward or context raises ``ValueError`` and
+        writes nothing (a context that ``select`` / ``scores`` just checked is not checked again)."""
         a, index, r = self._check_step(action, reward)
-        x = self._check_context(context, tuple(a.shape))
+        x = self._check_context(context, tuple(a.shape), finite=False)
+        scored = self._scored
+        checked = scored is not None and scored[0] is context and scored[1] == context._version
+        self._check_entries(a, r, None if checked else x)
         self._count(index, r)
         if a.ndim > len(self.batch_size):
             for t in range(a.shape[-1]):

@@ -13,6 +13,7 @@ termination after finitely many steps (at most ``A^S`` policies).
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import torch
@@ -34,6 +35,45 @@ def _warn_unconverged(what: str, done: Tensor, max_iters: int, hint: str) -> Non
     )
 
 
+def _mdp_name(mdp: TabularMDP, flat: int) -> str:
+    return f"MDP {flat} (flat index into the batch {tuple(mdp.batch_shape)})" if mdp.batch_shape else "the MDP"
+
+
+def _check_value_bound(mdp: TabularMDP, v: Tensor) -> None:
+    """Raise before iterating when the values could overflow the dtype (or start non-finite): T is a
+    gamma-contraction, so ``|V_k| <= max |v0| + max |R| / (1 - gamma)``, and ``V_{k+1} - V_k`` is at most twice that."""
+    r_max, v_max = mdp.R.abs().amax((-1, -2)), v.abs().amax(-1)  # [*B]
+    bound = v_max + r_max / (1 - mdp.gamma)
+    r_hi, v_hi, b_hi = torch.stack((r_max.amax(), v_max.amax(), bound.amax())).tolist()
+    if not math.isfinite(v_hi):
+        raise ValueError("v0 has NaN or inf entries: value iteration must start from finite values")
+    if not math.isfinite(r_hi):
+        raise ValueError("mdp.R has NaN or inf entries (changed after the TabularMDP was built?): the rewards must be "
+                         "finite")
+    top = torch.finfo(mdp.dtype).max
+    if not 2 * b_hi <= top:
+        i = int(bound.reshape(-1).argmax())
+        g, r = float(mdp.gamma.reshape(-1)[i]), float(r_max.reshape(-1)[i])
+        raise ValueError(
+            f"value iteration would overflow {mdp.dtype} for {_mdp_name(mdp, i)}: its rewards |R| <= {r:.4g} and "
+            f"gamma = {g} let the values reach max |v0| + max |R| / (1 - gamma) = {b_hi:.4g}, beyond half the largest "
+            f"{mdp.dtype} ({top:.4g}): rescale the rewards (the greedy policy does not change), lower gamma, or use "
+            "float64")
+
+
+def _divergence(mdp: TabularMDP, bad: Tensor, sweep: int) -> ValueError:
+    """The error for values that became inf / NaN though the a-priori bound held (P or gamma changed after the
+    TabularMDP was built): names the MDPs, their gamma and reward bound."""
+    i = int(bad.reshape(-1).nonzero()[0, 0])
+    g, r = float(mdp.gamma.reshape(-1)[i]), float(mdp.R.abs().amax((-1, -2)).reshape(-1)[i])
+    n = int(bad.sum())
+    return ValueError(
+        f"value iteration diverged: the values of {n} of {bad.numel()} MDPs became inf/NaN by sweep {sweep} "
+        f"(first: {_mdp_name(mdp, i)}, gamma = {g:.6g}, max |R| = {r:.4g}). With gamma < 1 and finite rewards this "
+        "cannot happen unless mdp.P, mdp.R or mdp.gamma changed after the TabularMDP was built (rows of P summing to "
+        "more than 1?): rebuild the TabularMDP, which checks them")
+
+
 def value_iteration(
     mdp: TabularMDP,
     *,
@@ -49,6 +89,8 @@ def value_iteration(
         tol: threshold on the stopping statistic. To match pymdptoolbox's ``epsilon``, pass
             ``tol = epsilon * (1 - gamma) / gamma`` with ``stop="span"``.
         max_iters: hard limit on sweeps; never overridden (a RuntimeWarning says when it stopped the run).
+            Values that would overflow the dtype (``max |v0| + max |R| / (1 - gamma)``), or a non-finite ``v0``,
+            raise a ValueError before the first sweep, naming the cause (gamma, the reward bound).
         stop: ``"sup"`` (``max_s |V_{k+1} - V_k|``) or ``"span"`` (``sp(V_{k+1} - V_k)``).
         v0: starting values ``[*B, S]`` (zeros by default).
 
@@ -66,11 +108,12 @@ def value_iteration(
     v = torch.zeros(*mdp.batch_shape, mdp.num_states, dtype=mdp.dtype, device=mdp.device)
     if v0 is not None:
         v = v0.to(v).clone()
+    _check_value_bound(mdp, v)
     iters = torch.zeros(mdp.batch_shape, dtype=torch.long, device=mdp.device)
     done = torch.zeros(mdp.batch_shape, dtype=torch.bool, device=mdp.device)
     residual = torch.full(mdp.batch_shape, float("inf"), dtype=mdp.dtype, device=mdp.device)
     all_live = True  # until some batch element stops, the masking below is the identity: skip it
-    for _ in range(max_iters):
+    for sweep in range(max_iters):
         diff = bellman_optimality(mdp, v) - v
         if stop == "sup":
             stat = diff.abs().amax(-1)
@@ -89,7 +132,11 @@ def value_iteration(
         n_done = int(done.sum())
         if n_done == done.numel():
             break
+        if sweep % 64 == 63 and not bool(torch.isfinite(stat).all()):  # an overflowed value never converges
+            raise _divergence(mdp, ~torch.isfinite(stat), int(iters.amax()))
         all_live = n_done == 0
+    if not torch.isfinite(residual).all():
+        raise _divergence(mdp, ~torch.isfinite(residual), int(iters.amax()))
     if not done.all():
         _warn_unconverged("value_iteration", done, max_iters, "raise max_iters or tol")
     q = q_values(mdp, v)

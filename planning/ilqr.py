@@ -26,6 +26,7 @@ own ``mu`` and line search; each iteration works only on the elements still runn
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import torch
@@ -53,6 +54,47 @@ def _total_cost(cost, final_cost, x: Tensor, u: Tensor, vectorized: bool) -> Ten
     return J if final_cost is None else J + call(final_cost, x[..., -1, :])
 
 
+def _where(flat: int, batch) -> str:
+    return f"batch element {flat} (flat index into the batch {tuple(batch)})" if batch else "the trajectory"
+
+
+def _trajectory_error(cost, final_cost, x: Tensor, u: Tensor, vectorized: bool, rows: Tensor, when: str, batch,
+                      alpha: Tensor | None = None) -> ValueError:
+    """The error for the first trajectory (of ``x [R, T+1, n]``, ``u [R, T, m]``; row r is batch element
+    ``rows[r]``) with a NaN / inf state, control or cost: which function made it, at which time step."""
+    call = (lambda fn, *a: fn(*a)) if vectorized else batched
+    T = u.shape[-2]
+    step_cost = call(cost, x[..., :-1, :], u)  # [R, T]
+    final = torch.zeros_like(step_cost[:, 0]) if final_cost is None else call(final_cost, x[..., -1, :])
+    bad = torch.cat([~torch.isfinite(x).all(-1), ~torch.isfinite(u).all(-1), ~torch.isfinite(step_cost),
+                     ~torch.isfinite(final)[:, None]], -1)  # [R, (T+1) + T + T + 1]
+    r = int(bad.any(-1).nonzero()[0, 0])
+    where = f"{_where(int(rows[r]), batch)}, {when}" + ("" if alpha is None else f" (step size alpha={alpha[r]:.3g})")
+
+    def first(mask: Tensor) -> float:
+        return float(mask.nonzero()[0, 0]) if bool(mask.any()) else math.inf
+
+    t_x, t_u = first(~torch.isfinite(x[r]).all(-1)), first(~torch.isfinite(u[r]).all(-1))
+    t_c = first(~torch.isfinite(step_cost[r]))
+    if math.isfinite(t_u) and t_u < t_x and t_u <= t_c:  # u_t is made from x_t: a bad x_t comes first
+        t = int(t_u)
+        return ValueError(f"the control u_{t} = {u[r, t].tolist()} is not finite at time step {t} for {where} "
+                          "(from NaN / inf gains)")
+    if math.isfinite(t_x) and t_x <= t_c:  # x_{t+1} comes before the cost of step t + 1
+        if t_x == 0:
+            return ValueError(f"x0 = {x[r, 0].tolist()} is not finite for {where}: the initial states must be finite")
+        t = int(t_x) - 1
+        return ValueError(f"dynamics returned {x[r, t + 1].tolist()} at time step {t}: f(x_{t}, u_{t}) is not finite "
+                          f"for finite x_{t} = {x[r, t].tolist()}, u_{t} = {u[r, t].tolist()}; {where}. Check the "
+                          "dynamics for a NaN there (a division by zero, a log or sqrt of a negative number)")
+    if math.isfinite(t_c):
+        t = int(t_c)
+        return ValueError(f"cost returned {float(step_cost[r, t])} at time step {t} for finite x_{t} = "
+                          f"{x[r, t].tolist()}, u_{t} = {u[r, t].tolist()}; {where}. The cost must be finite")
+    return ValueError(f"final_cost returned {float(final[r])} for the finite x_{T} = {x[r, T].tolist()}; {where}. "
+                      "The cost must be finite")
+
+
 def _rollout(f, x0, ubar, lo, hi, xbar=None, G=None, k=None, alpha=None):
     """States ``[M, T+1, n]`` and controls ``[M, T, m]`` of ``u_t = clip(ubar_t + alpha k_t + G_t (x_t - xbar_t))``."""
     xs, us, x = [x0], [], x0
@@ -77,6 +119,26 @@ def _derivatives(dynamics, cost, final_cost, x: Tensor, u: Tensor, vectorized: b
     else:
         lfx, lfxx = quadratize_final(final_cost, x[:, -1], vectorized=vectorized)
     return dict(fx=fx, fu=fu, lx=lx, lu=lu, lxx=lxx, lux=lux, luu=luu, lfx=lfx, lfxx=lfxx)
+
+
+_DERIVATIVES = {"fx": "df/dx of dynamics", "fu": "df/du of dynamics", "lx": "dl/dx of cost", "lu": "dl/du of cost",
+                "lxx": "d2l/dx2 of cost", "lux": "d2l/dudx of cost", "luu": "d2l/du2 of cost",
+                "lfx": "dl_f/dx of final_cost", "lfxx": "d2l_f/dx2 of final_cost"}
+
+
+def _check_derivatives(d: dict[str, Tensor], rows: Tensor, when: str, batch) -> None:
+    """Raise on a NaN / inf derivative about a finite trajectory (one sync): regularisation cannot repair it."""
+    finite = torch.stack([torch.isfinite(v).all() for v in d.values()]).tolist()
+    if all(finite):
+        return
+    key = next(k for k, ok in zip(d, finite, strict=True) if not ok)
+    v = d[key]
+    bad = ~torch.isfinite(v.reshape(*v.shape[: 1 if key in ("lfx", "lfxx") else 2], -1)).all(-1)
+    r, *t = bad.nonzero()[0].tolist()
+    at = f"at time step {t[0]}" if t else "at the final state"
+    raise ValueError(f"the derivative {_DERIVATIVES[key]} is NaN or inf {at} for {_where(int(rows[r]), batch)}, "
+                     f"{when}, about a finite trajectory: the function is not differentiable there (e.g. sqrt, norm "
+                     "or abs at 0); smooth it (sqrt(x^2 + eps)) or keep the trajectory away from that point")
 
 
 def _backward(d: dict[str, Tensor], ubar, lo, hi, mu, k_warm, bounded: bool):
@@ -188,6 +250,11 @@ def ilqr(
         :class:`rlblocks.modules.LinearFeedbackPolicy`; clip it to the limits; absent with ``gains=False``),
         ``cost [*B]``, ``costs [*B, I+1]`` (the cost after each of the I iterations run, first the initial cost),
         ``iterations [*B]`` (accepted steps), ``converged [*B]`` (bool) and the final ``mu [*B]``.
+
+    Raises:
+        ValueError: naming the batch element, the time step and the iteration, on a non-finite ``x0`` or ``u_init``
+            (after clipping), a NaN / inf state or cost along the initial rollout, a NaN one in a line-search rollout
+            (an inf there is a rejected step), or a NaN / inf derivative about the current trajectory.
     """
     if x0.dim() < 1 or not x0.dtype.is_floating_point:
         raise ValueError(f"x0 must be a floating tensor [*B, n]; got {x0.dtype} {tuple(x0.shape)}")
@@ -209,11 +276,24 @@ def ilqr(
     if (lo > hi).any():
         raise ValueError("u_min must not exceed u_max")
     u = torch.maximum(torch.minimum(u_init.to(**dd).expand(*batch, T, m).reshape(Nb, T, m), hi), lo)
+    if not bool(torch.isfinite(x0f).all() & torch.isfinite(u).all()):
+        bad_x, bad_u = ~torch.isfinite(x0f).all(-1), ~torch.isfinite(u).all(-1).all(-1)
+        if bad_x.any():
+            r = int(bad_x.nonzero()[0, 0])
+            raise ValueError(f"x0 = {x0f[r].tolist()} has a NaN or inf entry for {_where(r, batch)}: the initial "
+                             "states must be finite")
+        r = int(bad_u.nonzero()[0, 0])
+        t = int((~torch.isfinite(u[r]).all(-1)).nonzero()[0, 0])
+        raise ValueError(f"u_init has the NaN or inf control {u[r, t].tolist()} at time step {t} for {_where(r, batch)}"
+                         ": the initial controls must be finite (an infinite one only within finite u_min / u_max)")
     alphas = 10 ** torch.linspace(0, -3, 11, **dd) if alphas is None else torch.as_tensor(alphas, **dd)
     A = alphas.numel()
     f = dynamics if vectorized else vmap(dynamics)
     x, u = _rollout(f, x0f, u, lo, hi)
     J = _total_cost(cost, final_cost, x, u, vectorized)
+    if not bool(torch.isfinite(J).all() & torch.isfinite(x).all()):
+        raise _trajectory_error(cost, final_cost, x, u, vectorized, torch.arange(Nb), "in the rollout of u_init",
+                                batch)
     mu, dmu = torch.full((Nb,), float(mu_init), **dd), torch.ones(Nb, **dd)
     G, k = torch.zeros(Nb, T, m, n, **dd), torch.zeros(Nb, T, m, **dd)
     done, converged = torch.zeros(Nb, dtype=torch.bool, device=x0.device), torch.zeros_like(J, dtype=torch.bool)
@@ -225,9 +305,10 @@ def ilqr(
         dmu[i] = torch.clamp(dmu[i] * mu_factor, min=mu_factor)
         mu[i] = torch.clamp(mu[i] * dmu[i], min=mu_min)
 
-    def backward(idx: Tensor):
+    def backward(idx: Tensor, when: str):
         """Backward pass on elements idx, raising mu where it fails; returns (ok mask, dV1, dV2) over idx."""
         d = _derivatives(dynamics, cost, final_cost, x[idx], u[idx], vectorized)
+        _check_derivatives(d, idx, when, batch)
         dV1, dV2 = J.new_zeros(idx.numel()), J.new_zeros(idx.numel())
         ok = torch.zeros(idx.numel(), dtype=torch.bool, device=J.device)
         sub = torch.arange(idx.numel(), device=J.device)
@@ -243,11 +324,11 @@ def ilqr(
         stale[idx[ok]] = False
         return ok, dV1, dV2
 
-    for _ in range(max_iters):
+    for it in range(max_iters):
         idx = (~done).nonzero().squeeze(-1)
         if idx.numel() == 0:
             break
-        ok, dV1, dV2 = backward(idx)
+        ok, dV1, dV2 = backward(idx, f"in the backward pass of iteration {it + 1}")
         done[idx[~ok]] = True  # mu went past mu_max
         small = ok & (-(dV1 + dV2) <= tol * J[idx].abs())
         done[idx[small]], converged[idx[small]] = True, True
@@ -258,6 +339,12 @@ def ilqr(
             rep = [t[g].repeat(A, *[1] * (t.dim() - 1)) for t in (x0f, u, lo, hi, x, G, k)]  # [A*M, ...]
             xn, un = _rollout(f, *rep, alphas.repeat_interleave(M))
             Jn = _total_cost(cost, final_cost, xn, un, vectorized).view(A, M)
+            if bool(torch.isnan(Jn).any() | torch.isnan(xn).any()):  # NaN is a bug; inf, a step that is too long
+                rows = g.repeat(A)
+                nan = torch.isnan(Jn.view(-1)) | torch.isnan(xn).flatten(1).any(-1)
+                raise _trajectory_error(cost, final_cost, xn[nan], un[nan], vectorized, rows[nan],
+                                        f"in the line search of iteration {it + 1}", batch,
+                                        alphas.repeat_interleave(M)[nan])
             expected = alphas[:, None] * dV1 + alphas[:, None] ** 2 * dV2
             accept = (Jn < J[g]) & ((Jn - J[g]) / expected.clamp(max=-1e-300) > z_min)
             found = accept.any(0)
@@ -278,6 +365,6 @@ def ilqr(
     if gains:
         idx = stale.nonzero().squeeze(-1)
         if idx.numel():  # gains about the final trajectory
-            backward(idx)
+            backward(idx, "in the backward pass for the final gains")
         out.update(K=-G, k=u - _mv(G, x[:, :-1]))
     return TensorDict({key: v.reshape(batch + v.shape[1:]) for key, v in out.items()}, batch_size=batch)

@@ -51,6 +51,10 @@ def _prepare(args: dict, n: int, m: int, horizon: int | None, time_varying: bool
         dtype = torch.promote_types(dtype, v.dtype)
     if not dtype.is_floating_point:
         raise TypeError(f"the LQR matrices must be floating tensors; got {dtype}")
+    flat = [v.detach().reshape(-1).to(present["A"].device, dtype) for v in present.values()]
+    if not bool(torch.isfinite(torch.cat(flat)).all()):  # one pass, one sync; which input: only on failure
+        names = [k for k, v in zip(present, flat, strict=True) if not bool(torch.isfinite(v).all())]
+        raise ValueError(f"the LQR inputs must be finite: {', '.join(names)} has NaN or inf entries")
     device = present["A"].device
     prefixes = {}
     for k, v in present.items():
@@ -86,7 +90,10 @@ def _prepare(args: dict, n: int, m: int, horizon: int | None, time_varying: bool
 
 def _minimise(Qxx, Quu, Qux, qx, qu, where: str):
     L, info = torch.linalg.cholesky_ex(_sym(Quu))
-    if (info > 0).any():
+    if bool((info > 0).any() | ~torch.isfinite(L).all()):  # one sync
+        if not bool(torch.isfinite(Quu).all()):
+            raise ValueError(f"the cost-to-go P overflowed to inf/NaN {where} (an unstable system that the controls do "
+                             f"not reach, over a long horizon): shorten the horizon, rescale the system or use float64")
         raise ValueError(f"D + gamma B^T P B is not positive definite {where}; make D positive definite")
     K = torch.cholesky_solve(Qux, L)
     k = -0.5 * torch.cholesky_solve(qu.unsqueeze(-1), L).squeeze(-1)
@@ -137,7 +144,12 @@ def lqr(
         and ``noise_cost [*B, T+1]`` (so ``E[cost-to-go from x at t] = x^T P_t x + p_t^T x + s_t + noise_cost_t``);
         for an infinite horizon the same keys without the time dim, plus ``iterations [*B]`` and
         ``residual [*B]`` (the relative DARE residual, see :func:`dare_residual`).
-        A RuntimeWarning names the systems whose iteration did not reach ``tol``.
+
+    Infinite horizon: a ``ValueError`` when P diverges (``(A, B)`` not stabilisable: no finite cost); one
+    RuntimeWarning that names the systems whose iteration stopped at ``max_iters`` (saying which are not
+    stabilisable) and those whose closed loop is unstable (spectral radius >= 1, e.g. ``(A, C)`` not detectable:
+    an unpenalised unstable mode that the optimal K leaves alone), with the cause; the result is still the optimum
+    of the stated cost. The finite horizon has no stability requirement.
     """
     if not isinstance(B, Tensor) or B.dim() < 2:
         raise ValueError("B must be a tensor shaped [*batch, n, m]")

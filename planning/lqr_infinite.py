@@ -67,7 +67,9 @@ def _infinite(x: dict, batch, g: Tensor, method: str, tol, max_iters) -> TensorD
     gm = g[..., None, None]
 
     def converged(new, old):
-        return (new - old).abs_().amax((-1, -2)) <= tol * new.abs().amax((-1, -2)).clamp_min_(1.0)
+        """(converged, overflowed) per system; an overflowed system (inf / NaN in P) never converges."""
+        scale = new.abs().amax((-1, -2)).clamp_min_(1.0)
+        return (new - old).abs_().amax((-1, -2)) <= tol * scale, ~torch.isfinite(scale)
 
     if method == "doubling":
         max_iters = 100 if max_iters is None else max_iters
@@ -95,9 +97,10 @@ def _infinite(x: dict, batch, g: Tensor, method: str, tol, max_iters) -> TensorD
             AWT[:, n:] = torch.bmm(_mT(AkT), AWT[:, n:]).add_(GkT)  # (G_k + A_k W^-1 G_k A_k^T)^T
             AGT = AWT
             iters += (~done).long()
-            done |= converged(H_new, Hk)
+            ok, over = converged(H_new, Hk)
+            done |= ok
             Hk = H_new
-            if done.all():
+            if (done | over).all():
                 break
         P, done, iters = _sym(Hk).reshape(A.shape), done.reshape(batch), iters.reshape(batch)
     elif method == "riccati":
@@ -108,18 +111,136 @@ def _infinite(x: dict, batch, g: Tensor, method: str, tol, max_iters) -> TensorD
             Qxx, Quu, Qux, *_ = _q_terms(P, zero, A, B, C, D, N, None, None, None, g)
             P_new = _sym(Qxx - _mT(Qux) @ torch.linalg.solve(Quu, Qux))
             iters += (~done).long()
-            done = done | converged(P_new, P)
+            ok, over = converged(P_new, P)
+            done = done | ok
             P = P_new
-            if done.all():
+            if (done | over).all():
                 break
     else:
         raise ValueError(f"method must be 'doubling' or 'riccati'; got {method!r}")
+    diverged = ~torch.isfinite(P).all(-1).all(-1)
+    if diverged.any():
+        cause = _unreachable(x, g, diverged, batch) or (
+            "(A, B) passes the PBH test (stabilisable), so this is numerical: check the scale of A, B, C and D, or use "
+            "float64")
+        raise ValueError(f"the {method} iteration diverged (P overflowed to inf/NaN) for {_which(diverged, batch)}; "
+                         f"{cause}")
+    out = _stationary(x, P, g, iters, batch)
+    _check_closed_loop(x, g, out["K"], done, method, tol, max_iters, batch)
+    return out
+
+
+def _which(mask: Tensor, batch) -> str:
+    """``"the system"`` (no batch) or ``"2 of 5 systems ([0, 4], flat indices into the batch (5,))"``."""
+    idx = mask.reshape(-1).nonzero().view(-1).tolist()
+    if not batch:
+        return "the system"
+    shown = ", ".join(map(str, idx[:8])) + (", ..." if len(idx) > 8 else "")
+    return f"{len(idx)} of {mask.numel()} systems ([{shown}], flat indices into the batch {tuple(batch)})"
+
+
+def _lost_modes(A: Tensor, B: Tensor) -> list[list[complex]]:
+    """Per system (flat), the eigenvalues ``lambda`` of ``A`` with ``|lambda| >= 1`` where ``[A - lambda I, B]`` loses
+    rank (the PBH test, in float64): the unstable modes that ``B`` cannot reach. ``(A^T, C^T)``: those ``C`` does
+    not see."""
+    n = A.shape[-1]
+    A, B = A.detach().double().cpu().reshape(-1, n, n), B.detach().double().cpu().reshape(-1, n, B.shape[-1])
+    lam = torch.linalg.eigvals(A)  # [N, n]
+    Ac, Bc = A.to(lam.dtype)[:, None], B.to(lam.dtype)[:, None].expand(-1, n, -1, -1)
+    M = torch.cat([Ac - lam[..., None, None] * torch.eye(n, dtype=lam.dtype), Bc], -1)  # [N, n modes, n, n + m]
+    smallest = torch.linalg.svdvals(M)[..., -1]
+    scale = torch.maximum(A.abs().amax((-1, -2)), B.abs().amax((-1, -2)))[:, None].clamp_min(1.0) + lam.abs()
+    lost = (smallest <= 1e-6 * scale) & (lam.abs() >= 1 - 1e-9)
+    return [[complex(z) for z in lam[i][lost[i]].tolist()] for i in range(lam.shape[0])]
+
+
+def _pbh(x: dict, g: Tensor, mask: Tensor, observe: bool = False) -> list[tuple[int, list[complex]]]:
+    """``(flat index, modes of A)`` of the systems in ``mask`` with unstable modes of ``sqrt(gamma) A`` that ``B``
+    cannot reach (``observe``: that the state cost does not see), the cross term ``N`` folded in (``A - B D^-1 N^T``,
+    ``C - N D^-1 N^T``): the pair whose stabilisability / detectability decide the (discounted) problem."""
+    A, B, C, N = x["A"], x["B"], x["C"], x.get("N")
+    if N is not None:
+        DinvNT = torch.linalg.solve(x["D"], _mT(N))
+        A, C = A - B @ DinvNT, _sym(C - N @ DinvNT)
+    root = g.sqrt()
+    A = root[..., None, None] * A
+    flat = mask.reshape(-1).nonzero().view(-1).tolist()
+    n = A.shape[-1]
+    A, other = (_mT(A), C) if observe else (A, B)
+    lost = _lost_modes(A.reshape(-1, n, n)[flat], other.reshape(-1, n, other.shape[-1])[flat])
+    root = root.expand(mask.shape).reshape(-1).tolist()
+    return [(i, [z / root[i] for z in m]) for i, m in zip(flat, lost, strict=True) if m]  # modes of A itself
+
+
+def _modes(modes: list[complex]) -> str:
+    return ", ".join(f"{z.real:.4g}" if z.imag == 0 else f"{z.real:.4g}{z.imag:+.4g}j" for z in modes)
+
+
+def _shown(bad: list, batch) -> str:
+    """``" for 2 of them (system 3 shown)"`` in a batch, nothing for a single system."""
+    return f" for {len(bad)} of them (system {bad[0][0]} shown)" if batch else ""
+
+
+def _unreachable(x: dict, g: Tensor, mask: Tensor, batch) -> str | None:
+    """Words for the systems in ``mask`` that are not stabilisable (None: all pass the PBH test)."""
+    bad = _pbh(x, g, mask)
+    if not bad:
+        return None
+    top = max(abs(z) for z in bad[0][1])
+    return (f"(A, B) is not stabilisable{_shown(bad, batch)}: the unstable mode(s) {_modes(bad[0][1])} of A cannot be "
+            f"reached from B (PBH test), so P grows without bound: give B an input on that mode, or discount with "
+            f"gamma < 1 / |lambda|^2 = {1 / top**2:.4g}")
+
+
+def _spectral_radius_bound(M: Tensor) -> Tensor:
+    """Per matrix of ``M [*B, n, n]``: a number < 1 when its spectral radius is < 1, else the spectral radius itself.
+    ``rho(M)^16 <= ||M^16||_inf`` certifies most stable matrices with four products; eigenvalues (~4x the time) are
+    computed only for the others."""
+    X = M
+    for _ in range(4):
+        X = X @ X
+    bound = X.abs().sum(-1).amax(-1)  # >= rho(M)^16; inf / NaN where the powers overflow: not certified
+    rho = torch.zeros_like(bound)
+    todo = ~(bound < 1)
+    if todo.any():
+        rho[todo] = torch.linalg.eigvals(M[todo]).abs().amax(-1).to(rho.dtype)
+    return rho
+
+
+def _check_closed_loop(x: dict, g: Tensor, K: Tensor, done: Tensor, method: str, tol, max_iters, batch) -> None:
+    """One RuntimeWarning that names the systems whose iteration stopped at ``max_iters`` and the converged ones
+    whose closed loop ``A - B K`` is unstable (spectral radius >= 1), with the cause."""
+    rho = _spectral_radius_bound(x["A"] - x["B"] @ K)
+    unstable = (rho >= 1) & done  # an unconverged K is reported as such
+    if done.all() and not unstable.any():
+        return
+    parts = []
     if not done.all():
-        warnings.warn(
-            f"the {method} iteration stopped at max_iters={max_iters} before tol={tol} for {(~done).sum().item()} of "
-            f"{done.numel()} systems; check that (A, B) is stabilisable and (A, C) detectable, or raise max_iters",
-            RuntimeWarning, stacklevel=2)
-    return _stationary(x, P, g, iters, batch)
+        cause = _unreachable(x, g, ~done, batch) or "(A, B) is stabilisable (PBH test): raise max_iters"
+        parts.append(f"the {method} iteration stopped at max_iters={max_iters} before tol={tol} for "
+                     f"{_which(~done, batch)} (an unconverged K need not stabilise); {cause}")
+    if unstable.any():  # the closed loop is undiscounted: the PBH tests here are too
+        one = torch.ones_like(g)
+        unreached, unseen = _pbh(x, one, unstable), _pbh(x, one, unstable, observe=True)
+        if unreached:
+            seen = {i for i, _ in unseen}
+            why = ("C does not penalise them either, so they cost nothing" if unreached[0][0] in seen else
+                   "the discount keeps their cost finite")
+            cause = (f"B cannot reach the unstable mode(s) {_modes(unreached[0][1])} of A{_shown(unreached, batch)} "
+                     f"((A, B) is not stabilisable, PBH test), so no K stabilises them ({why}): give B an input on "
+                     "them")
+        elif unseen:
+            cause = (f"C does not penalise the unstable mode(s) {_modes(unseen[0][1])} of A{_shown(unseen, batch)} "
+                     f"((A, C) is not detectable, PBH test), so the optimal K leaves them alone at zero cost: penalise "
+                     f"them in C (C positive definite is enough) to get a stabilising K")
+        elif bool((g.sqrt() * rho < 1)[unstable].all()):
+            cause = ("the discount makes letting the state grow cheaper than controlling it (sqrt(gamma) (A - B K) "
+                     "is stable): raise gamma towards 1 or penalise the state more in C")
+        else:
+            cause = "check that (A, B) is stabilisable and (A, C) detectable"
+        parts.append(f"the closed loop A - B K is unstable (spectral radius {rho[unstable].amax().item():.6g} >= 1) "
+                     f"for {_which(unstable, batch)}: {cause}")
+    warnings.warn("; and ".join(parts), RuntimeWarning, stacklevel=4)  # the caller of lqr
 
 
 def _stationary(x: dict, P: Tensor, g: Tensor, iters: Tensor, batch) -> TensorDict:
