@@ -15,7 +15,7 @@ import torch
 from tensordict import TensorDict
 
 from rlblocks.imitation.lerobot import LeRobotWriter, load_lerobot
-from rlblocks.imitation.lerobot_format import UNFINISHED_MARKER
+from rlblocks.imitation.lerobot_format import UNFINISHED_MARKER, UnfinishedWriteError
 from rlblocks.imitation.lerobot_write import STAGING, written_episodes
 
 
@@ -147,6 +147,8 @@ def test_resume_after_sigkill_equals_an_uninterrupted_write(tmp_path, pixels):
     assert proc.exitcode == -signal.SIGKILL and side.read_text().split() == ["0", "1", "2"]
     assert (root / UNFINISHED_MARKER).is_file() and not (root / "meta").exists()
     assert written_episodes(root) == 3
+    with pytest.raises(UnfinishedWriteError, match=r"resume it with LeRobotWriter\(.*fps=10, resume=True\)"):
+        load_lerobot(root)  # the reader names the interrupted write and the exact call that resumes it
     writer = LeRobotWriter(root, fps=10, resume=True)
     assert [r["length"] for r in writer.episodes] == [5, 6, 7]  # exactly the first k episodes
     with writer:
