@@ -3,8 +3,8 @@ choice, each one C++ call over the batch instead of several small tensor ops (bu
 
 * ``observe_counts``: ``n[i, a_i] += 1``, ``S[i, a_i] += r_i`` for every instance ``i``, after checking every entry:
   an arm index outside ``[0, K)``, a non-finite reward, or (``bounds=(lo, hi)``) a reward outside ``[lo, hi]`` raises
-  a ``ValueError`` that names the instance, and nothing is written. The tensor path's two ``scatter_add_`` do the
-  same update with no finiteness check.
+  a ``ValueError`` that names the instance, and nothing is written. The tensor path (``BanditAgent.observe``) makes the
+  same checks with the same messages before its two ``scatter_add_``.
 * ``UCBIndex.argmax``: UCB1's choice (Auer et al. 2002) ``argmax_a S_a / n_a + w / sqrt(n_a)`` per instance with
   ``w = c sqrt(2 ln t)``, the lowest unplayed arm first, the lowest index among exact ties. The two halves of the
   index, ``S_a / n_a`` and ``1 / sqrt(n_a)``, live in a table beside the buffers that ``observe_counts`` updates for
