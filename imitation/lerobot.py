@@ -8,8 +8,15 @@ Example::
     rb.append_transform(stats_transform(rb.meta))                      # (x - mean) / std on observations
     batch = rb.sample()                                                # ("observation", "state"), "action", ...
 
-The pieces live in ``lerobot_format`` (format facts, metadata, statistics), ``lerobot_read``, ``lerobot_write``,
-``lerobot_record`` and ``lerobot_video`` (PyAV decoding and encoding).
+Datasets larger than memory, and temporal windows as ``LeRobotDataset(delta_timestamps=...)`` gives them::
+
+    rb = load_lerobot("path/to/dataset", storage="memmap", batch_size=256,       # memory-mapped, cached once
+                      delta_timestamps={"observation.state": [-0.1, 0.0], "action": [0.0, 0.1, 0.2]})
+    batch = rb.sample()  # batch["action"]: [256, 3, A], batch["action_is_pad"]: [256, 3]
+
+The pieces live in ``lerobot_format`` (format facts, metadata, statistics), ``lerobot_read``, ``lerobot_memmap``
+(the memory-mapped cache), ``lerobot_windows`` (delta_timestamps), ``lerobot_write``, ``lerobot_record`` and
+``lerobot_video`` (PyAV decoding and encoding).
 """
 
 from __future__ import annotations
@@ -20,27 +27,42 @@ import numpy as np
 import torch
 from torchrl.envs import Compose, ObservationNorm
 
-from .lerobot_format import LeRobotFormatError, aggregate_stats, episode_stats, feature_to_key, stats_path
+from .lerobot_format import (
+    QUANTILE_AGGREGATIONS,
+    LeRobotFormatError,
+    aggregate_stats,
+    episode_stats,
+    feature_to_key,
+    read_episode_stats,
+    stats_path,
+    stats_quantile_aggregation,
+)
 from .lerobot_read import LeRobotMeta, LeRobotReplayBuffer, load_lerobot, resolve_root
 from .lerobot_record import record, split_episodes, write_lerobot
 from .lerobot_video import LeRobotFrames, decode_frames
+from .lerobot_windows import LeRobotWindows, delta_indices
 from .lerobot_write import LeRobotWriter, default_key_map
 
 __all__ = [
+    "QUANTILE_AGGREGATIONS",
     "LeRobotFormatError",
     "LeRobotFrames",
     "LeRobotMeta",
     "LeRobotReplayBuffer",
+    "LeRobotWindows",
     "LeRobotWriter",
     "aggregate_stats",
     "decode_frames",
     "default_key_map",
+    "delta_indices",
     "episode_stats",
     "feature_to_key",
     "load_lerobot",
+    "read_episode_stats",
     "record",
     "resolve_root",
     "split_episodes",
+    "stats_quantile_aggregation",
     "stats_transform",
     "write_lerobot",
 ]

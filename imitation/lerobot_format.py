@@ -114,8 +114,8 @@ def check_finished(root: Path) -> None:
     if not marker.exists():
         return
     fps = "<fps>"
-    try:  # the writer may record its fps in the marker; the message only needs it as a hint
-        recorded = json.loads(marker.read_text())
+    try:  # the writer's journal: its first line holds the settings (fps among them); only a hint for the message
+        recorded = json.loads(marker.read_text().split("\n", 1)[0])
         if isinstance(recorded, dict) and _positive_number(recorded.get("fps")):
             fps = recorded["fps"]
     except (OSError, ValueError):
@@ -141,9 +141,14 @@ def read_parquet(path: Path, columns: list[str] | None = None, *, schema_only: b
     try:
         return pq.read_schema(path) if schema_only else pq.read_table(path, columns=columns)
     except (pa.ArrowException, OSError) as err:
-        detail = " ".join(str(err).split())  # arrow's messages span lines
-        raise LeRobotFormatError(f"{path}: not a readable parquet file ({type(err).__name__}: {detail}); it is "
-                                 "truncated or corrupt: re-download the dataset, or re-record it.") from err
+        raise parquet_error(path, err) from err
+
+
+def parquet_error(path: Path, err: Exception) -> LeRobotFormatError:
+    """The error for a parquet file that pyarrow cannot read: the path, arrow's reason, and the fix."""
+    detail = " ".join(str(err).split())  # arrow's messages span lines
+    return LeRobotFormatError(f"{path}: not a readable parquet file ({type(err).__name__}: {detail}); it is "
+                              "truncated or corrupt: re-download the dataset, or re-record it.")
 
 
 def read_info(root: Path) -> dict:
@@ -319,11 +324,20 @@ def episode_stats(array: np.ndarray, *, image: bool = False) -> dict[str, np.nda
     return out
 
 
-def aggregate_stats(stats: list[dict[str, dict[str, np.ndarray]]]) -> dict[str, dict[str, np.ndarray]]:
+#: How per-episode quantiles become dataset quantiles. ``"weighted_mean"``: the count-weighted mean of the episodes'
+#: quantiles (every lerobot release through 0.6.1; what ``LeRobotWriter`` writes). ``"envelope"``: the smallest
+#: episode value for q <= 50, the largest for q > 50 (lerobot's main branch after 0.6.1: bounds, not estimates).
+QUANTILE_AGGREGATIONS = ("weighted_mean", "envelope")
+
+
+def aggregate_stats(stats: list[dict[str, dict[str, np.ndarray]]], *,
+                    quantiles: str = "weighted_mean") -> dict[str, dict[str, np.ndarray]]:
     """Dataset statistics from per-episode ones: min of mins, max of maxes, count-weighted mean, pooled variance.
 
-    Quantiles are the count-weighted mean of the episodes' quantiles (what lerobot 0.4 stores in stats.json).
+    Quantiles (``q01`` ... ``q99``) follow ``quantiles``, one of :data:`QUANTILE_AGGREGATIONS`.
     """
+    if quantiles not in QUANTILE_AGGREGATIONS:
+        raise ValueError(f"quantiles must be one of {QUANTILE_AGGREGATIONS}, got {quantiles!r}")
     out = {}
     for key in dict.fromkeys(k for s in stats for k in s):
         parts = [s[key] for s in stats if key in s]
@@ -340,11 +354,77 @@ def aggregate_stats(stats: list[dict[str, dict[str, np.ndarray]]]) -> dict[str, 
             "std": np.sqrt(var / total),
             "count": np.array([int(total)]),
         }
-        for q in QUANTILES:
+        for q in _quantile_keys(parts[0]):
             if all(q in p for p in parts):
-                agg[q] = (np.stack([np.asarray(p[q], np.float64) for p in parts]) * w).sum(0) / total
+                values = np.stack([np.asarray(p[q], np.float64) for p in parts])
+                if quantiles == "weighted_mean":
+                    agg[q] = (values * w).sum(0) / total
+                else:
+                    agg[q] = values.min(0) if int(q[1:]) <= 50 else values.max(0)
         out[key] = agg
     return out
+
+
+def _quantile_keys(stats: dict) -> list[str]:
+    """The quantile entries of one feature's statistics (``q01``, ``q50``, ...), as lerobot names them."""
+    return [k for k in stats if k.startswith("q") and k[1:].isdigit()]
+
+
+def read_episode_stats(root: Path, version: str) -> list[dict[str, dict[str, np.ndarray]]]:
+    """Per-episode statistics, by episode: v3.0's ``stats/<feature>/<stat>`` columns of meta/episodes, v2.1's
+    ``meta/episodes_stats.jsonl``; [] where the dataset keeps none (v2.0)."""
+    if version == V30:
+        rows = []
+        for path in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
+            names = [n for n in read_parquet(path, schema_only=True).names if n.startswith("stats/")]
+            table = read_parquet(path, columns=["episode_index", *names])
+            for row in table.to_pylist():
+                stats: dict[str, dict[str, np.ndarray]] = {}
+                for name in names:
+                    feature, stat = name[len("stats/"):].rsplit("/", 1)
+                    if row[name] is not None:
+                        stats.setdefault(feature, {})[stat] = np.asarray(row[name])
+                rows.append((row["episode_index"], stats))
+        return [s for _, s in sorted(rows, key=lambda r: r[0])]
+    path = root / "meta" / "episodes_stats.jsonl"
+    if not path.is_file():
+        return []
+    rows = list(_jsonl(path))
+    _require_fields(path, rows, ("episode_index", "stats"))
+    return [{k: {s: np.asarray(v) for s, v in d.items()} for k, d in row["stats"].items()}
+            for row in sorted(rows, key=lambda r: r["episode_index"])]
+
+
+def stats_quantile_aggregation(root: Path, version: str, *, rtol: float = 1e-6) -> str:
+    """Which aggregation produced ``meta/stats.json``'s quantiles, found by recomputing both from the episodes' stats.
+
+    Returns ``"weighted_mean"`` or ``"envelope"`` (see :data:`QUANTILE_AGGREGATIONS`), ``"either"`` when both give
+    the same values (one episode), ``"other"`` when neither does (e.g. quantiles computed over all frames, or an
+    edited file), ``"unknown"`` when there are no per-episode statistics to compare with, and ``"none"`` when the
+    dataset has no stats.json or it holds no quantiles.
+    """
+    path = root / "meta" / "stats.json"
+    if not path.is_file():
+        return "none"
+    stored = read_stats(root, version)
+    if not any(_quantile_keys(d) for d in stored.values()):
+        return "none"
+    episodes = read_episode_stats(root, version)
+    if not episodes:
+        return "unknown"
+    matches = []
+    for how in QUANTILE_AGGREGATIONS:
+        again, compared, equal = aggregate_stats(episodes, quantiles=how), 0, True
+        for feature, d in stored.items():
+            for q in _quantile_keys(d):
+                if q in again.get(feature, {}):
+                    compared += 1
+                    want = np.asarray(d[q], np.float64)
+                    got = again[feature][q]
+                    equal &= want.shape == got.shape and bool(np.allclose(want, got, rtol=rtol, atol=1e-12))
+        if compared and equal:
+            matches.append(how)
+    return "either" if len(matches) == 2 else matches[0] if matches else "other"
 
 
 def _require(path: Path, what: str) -> None:

@@ -11,6 +11,11 @@ Layout of the stored TensorDict (one row per frame, TorchRL's ``("next", key)`` 
 - ``episode``, ``frame``, ``timestamp``, ``dataset_index`` (LeRobot's ``index``: the buffer writes its own
   ``"index"`` on sampling) and ``task_index``; the sampling transform adds the ``task`` string;
 - video features as frame references, decoded on sampling (see :mod:`rlblocks.imitation.lerobot_video`).
+
+``storage="memory"`` holds this TensorDict in RAM; ``storage="memmap"`` holds the same one in a memory-mapped cache
+(:mod:`rlblocks.imitation.lerobot_memmap`) built by decoding the data files a piece of whole episodes at a time,
+with the same checks. ``delta_timestamps`` adds temporal windows on sampling
+(:mod:`rlblocks.imitation.lerobot_windows`).
 """
 
 from __future__ import annotations
@@ -25,26 +30,34 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer, TensorStorage
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers import SliceSampler
+from tqdm.auto import tqdm
 
+from . import lerobot_memmap
 from .lerobot_format import (
     DEFAULT_COLUMNS,
     V30,
     LeRobotFormatError,
     check_finished,
     feature_to_key,
+    parquet_error,
     read_episodes,
     read_info,
     read_parquet,
     read_stats,
     read_tasks,
     resolve_root,
+    stats_quantile_aggregation,
 )
 from .lerobot_video import VIDEO_REF, LeRobotFrames
+from .lerobot_windows import LeRobotWindows, delta_indices
 
+#: Rows decoded at a time when building a memory-mapped cache (pieces hold whole episodes, so they can be longer).
+PIECE_ROWS = 1 << 16
 _TORCH_DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.float16, "int64": torch.int64,
                  "int32": torch.int32, "int16": torch.int16, "int8": torch.int8, "uint8": torch.uint8,
                  "bool": torch.bool}
@@ -62,6 +75,9 @@ class LeRobotMeta:
     key_map: dict = field(default_factory=dict)
     video_files: list[Path] = field(default_factory=list)
     next_done_is: str = "terminated"
+    #: the memory-mapped cache entry the frames live in (``storage="memmap"``), and whether this load built it
+    cache: Path | None = None
+    cache_built: bool = False
 
     @property
     def fps(self) -> float:
@@ -74,6 +90,10 @@ class LeRobotMeta:
     @property
     def version(self) -> str:
         return self.info["codebase_version"]
+
+    def quantile_aggregation(self) -> str:
+        """How ``meta/stats.json``'s quantiles were aggregated over episodes (see ``stats_quantile_aggregation``)."""
+        return stats_quantile_aggregation(self.root, self.version)
 
 
 class LeRobotReplayBuffer(TensorDictReplayBuffer):
@@ -98,6 +118,10 @@ def load_lerobot(
     next_done_is: str = "terminated",
     revision: str | None = None,
     device: torch.device | str | None = None,
+    storage: str = "memory",
+    cache_dir: str | os.PathLike | None = None,
+    delta_timestamps: dict[str, Sequence[float]] | None = None,
+    progress: bool = True,
 ) -> LeRobotReplayBuffer:
     """Load a LeRobot dataset as a TorchRL replay buffer (layout in the module docstring).
 
@@ -112,7 +136,17 @@ def load_lerobot(
         exclude: feature names to leave out (e.g. ``image`` or ``string`` features, which are not supported).
         next_done_is: ``"terminated"`` (default) or ``"truncated"``: what LeRobot's ``next.done`` column means.
         revision: hub revision, for a repo id.
-        device: where the stored tensors live.
+        device: where the stored tensors live (``storage="memory"`` only).
+        storage: ``"memory"`` (the frames in RAM) or ``"memmap"``: the non-video frames in a memory-mapped TorchRL
+            ``LazyMemmapStorage`` built once from the parquet files (one file in memory at a time) into a cache
+            folder and reused until an input file changes (see :mod:`rlblocks.imitation.lerobot_memmap`); the
+            buffer then equals the in-memory one frame for frame.
+        cache_dir: where memmap caches live (default ``$RLBLOCKS_CACHE`` or ``~/.cache/rlblocks``); never the
+            dataset folder.
+        delta_timestamps: temporal windows, ``{feature: offsets in seconds}`` as ``LeRobotDataset`` takes them:
+            sampled frames hold ``[*batch, T, *shape]`` at the feature's key and ``<key>_is_pad`` masks (see
+            :mod:`rlblocks.imitation.lerobot_windows`).
+        progress: show a progress bar over the data files when reading takes more than a second.
 
     Raises:
         UnfinishedWriteError: the folder is a LeRobotWriter's unfinished write (it holds ``UNFINISHED_MARKER``).
@@ -122,6 +156,17 @@ def load_lerobot(
     """
     if next_done_is not in ("terminated", "truncated"):
         raise ValueError(f"next_done_is must be 'terminated' or 'truncated', got {next_done_is!r}")
+    if storage not in ("memory", "memmap"):
+        raise ValueError(f"storage must be 'memory' or 'memmap', got {storage!r}")
+    if storage == "memmap" and capacity is not None:
+        raise ValueError("capacity with storage='memmap' would add frames to the shared cache of the dataset; use "
+                         "storage='memory' for a buffer that grows (DAgger), or leave capacity out.")
+    if storage == "memmap" and device is not None and torch.device(device).type != "cpu":
+        raise ValueError(f"storage='memmap' keeps the frames on disk (cpu), not on {device}; move sampled batches "
+                         "with rb.append_transform(lambda td: td.to(device)), or use storage='memory'.")
+    if delta_timestamps is not None and capacity is not None:
+        raise ValueError("delta_timestamps with capacity: windows index the dataset's own frames and frames added "
+                         "later have no episode layout; leave one of them out.")
     if set(exclude) & set(DEFAULT_COLUMNS):
         raise ValueError(f"exclude={list(exclude)}: the columns {list(DEFAULT_COLUMNS)} are always read.")
     root = resolve_root(source, revision)
@@ -142,6 +187,7 @@ def load_lerobot(
     if videos and not isinstance(info.get("video_path"), str):
         raise LeRobotFormatError(f"{info_path}: video features {videos} but video_path is {info.get('video_path')!r}; "
                                  "restore info.json from the original dataset, or load with video=False.")
+    windows = _window_keys(delta_timestamps, features, info, key_map) if delta_timestamps is not None else {}
     needed = tuple(f"videos/{n}/{c}" for n in videos for c in ("chunk_index", "file_index", "from_timestamp"))
     all_episodes = read_episodes(root, version, needed if version == V30 else ())
     _check_totals(root, info, all_episodes)
@@ -156,23 +202,143 @@ def load_lerobot(
     meta = LeRobotMeta(root, info, read_tasks(root, version), eps, read_stats(root, version), key_map,
                        next_done_is=next_done_is)
     columns = {k: v for k, v in features.items() if v["dtype"] != "video"}
-    table, row_files = _read_frames(root, info, eps, columns, np.array(sorted(by_index)), len(meta.tasks))
-    td, successor = _frames_to_tensordict(table, row_files, columns, key_map, next_done_is)
-    for name in videos:
-        _add_video_refs(td, meta, name, table, successor)
-    if device is not None:
-        td = td.to(device)
+    groups = _file_groups(root, info, eps)
+    reading = dict(columns=columns, known=np.array(sorted(by_index)), n_tasks=len(meta.tasks), key_map=key_map,
+                   next_done_is=next_done_is, videos=videos, progress=progress)
+    if storage == "memmap":
+        store, td = _memmap_frames(meta, groups, cache_dir, reading)
+    else:
+        td = _memory_frames(meta, groups, reading)
+        if device is not None:
+            td = td.to(device)
+        if capacity is not None and capacity > len(td):
+            store = LazyTensorStorage(capacity, device=device if device is not None else "cpu")
+        else:
+            store = TensorStorage(td)
     if slice_len is not None:
         sampler = SliceSampler(slice_len=slice_len, traj_key="episode", strict_length=False)
-    if capacity is not None and capacity > len(td):
-        storage = LazyTensorStorage(capacity, device=device if device is not None else "cpu")
-    else:
-        storage = TensorStorage(td)
     transform = LeRobotFrames(meta.tasks, [feature_to_key(n, key_map) for n in videos], meta.video_files, meta.fps)
-    rb = LeRobotReplayBuffer(meta=meta, storage=storage, sampler=sampler, batch_size=batch_size, transform=transform)
-    if isinstance(storage, LazyTensorStorage):
+    rb = LeRobotReplayBuffer(meta=meta, storage=store, sampler=sampler, batch_size=batch_size, transform=transform)
+    if isinstance(store, LazyTensorStorage) and not isinstance(store, LazyMemmapStorage):
         rb.extend(td)
+    if windows:
+        lengths = [int(e["length"]) for e in eps]
+        starts = np.cumsum([0, *lengths[:-1]])
+        first = td.get("frame")[torch.as_tensor(starts)].tolist()
+        rb.append_transform(LeRobotWindows(td.select(*windows), windows, wanted, lengths, first))
     return rb
+
+
+def _window_keys(delta_timestamps: dict, features: dict, info: dict, key_map: dict) -> dict:
+    """TorchRL key -> frame offsets of each windowed feature; a feature that is not loaded, or a video, is refused."""
+    offsets = delta_indices(delta_timestamps, info["fps"])
+    out = {}
+    for name, frames in offsets.items():
+        if name not in features:
+            raise KeyError(f"delta_timestamps names {name!r}, which is not a loaded feature (loaded: "
+                           f"{sorted(features)}); fix the name, or remove it from exclude=[...].")
+        if features[name]["dtype"] == "video":
+            raise NotImplementedError(f"delta_timestamps[{name!r}]: windows of video features are not supported "
+                                      "yet; window the other features, or sample slices (slice_len=...).")
+        if name == "next.done" and name not in key_map:
+            raise ValueError("delta_timestamps['next.done']: next.done is stored as ('next', 'terminated'/"
+                             "'truncated'), not at a key of its own; window those with key_map={'next.done': ...}.")
+        out[feature_to_key(name, key_map)] = frames
+    return out
+
+
+def _file_groups(root: Path, info: dict, eps: list[dict]) -> dict[Path, list[dict]]:
+    """Data file -> the wanted episodes whose frames it holds (in episode order)."""
+    groups: dict[Path, list[dict]] = {}
+    for e, name in zip(eps, _data_files(info, eps), strict=True):
+        groups.setdefault(root / name, []).append(e)
+    return groups
+
+
+def _bar(items, progress: bool, what: str):
+    return tqdm(items, desc=what, unit="file", delay=1.0, disable=not progress)
+
+
+def _memory_frames(meta: LeRobotMeta, groups: dict[Path, list[dict]], reading: dict) -> TensorDict:
+    """The stored layout of every wanted frame, in memory."""
+    tables, files = [], []
+    for path, eps in _bar(groups.items(), reading["progress"], f"reading {meta.root.name}"):
+        tables.append(_read_file(path, eps, reading["columns"], reading["known"], reading["n_tasks"]))
+        files.append(np.full(len(tables[-1]), str(path), dtype=object))
+    try:
+        table = pa.concat_tables(tables)
+    except pa.ArrowInvalid as err:
+        raise LeRobotFormatError(f"{list(map(str, groups))}: the data files store different column types ({err}); "
+                                 "rewrite the dataset so that they agree with meta/info.json.") from err
+    row_files = np.concatenate(files)
+    order = np.lexsort((table["frame_index"].to_numpy(), table["episode_index"].to_numpy()))
+    if not np.array_equal(order, np.arange(len(order))):
+        table, row_files = table.take(pa.array(order)), row_files[order]
+    td, successor = _frames_to_tensordict(table, row_files, reading["columns"], reading["key_map"],
+                                          reading["next_done_is"])
+    timestamp = table["timestamp"].to_numpy()
+    for name in reading["videos"]:
+        _add_video_refs(td, meta, name, timestamp, successor, meta.episodes)
+    return td
+
+
+def _memmap_frames(meta: LeRobotMeta, groups: dict[Path, list[dict]], cache_dir, reading: dict):
+    """The frames in a memory-mapped cache entry (built now when absent or stale): its storage and TensorDict."""
+    root = meta.root
+    inputs = [root / "meta" / "info.json", *groups]
+    if meta.version == V30:
+        inputs += [root / "meta" / "tasks.parquet", *(root / "meta" / "episodes").glob("chunk-*/file-*.parquet")]
+    else:
+        inputs += [root / "meta" / n for n in ("tasks.jsonl", "episodes.jsonl")]
+    options = dict(episodes=[int(e["episode_index"]) for e in meta.episodes], columns=reading["columns"],
+                   key_map=sorted((k, repr(v)) for k, v in meta.key_map.items()), videos=reading["videos"],
+                   next_done_is=reading["next_done_is"], version=meta.version)
+    entry = lerobot_memmap.entry_dir(Path(cache_dir) if cache_dir is not None else lerobot_memmap.default_cache_dir(),
+                                     root, options)
+    states = lerobot_memmap.file_states(root, inputs)
+    manifest = lerobot_memmap.read_manifest(entry)
+    if manifest is None or manifest.get("files") != states:
+        n = sum(int(e["length"]) for e in meta.episodes)
+        by_index = {int(e["episode_index"]): e for e in meta.episodes}
+        starts = dict(zip((int(e["episode_index"]) for e in meta.episodes),
+                          np.cumsum([0, *(int(e["length"]) for e in meta.episodes[:-1])]).tolist(), strict=True))
+
+        def chunks():
+            for path, eps in _bar(groups.items(), reading["progress"], f"building memmap cache of {root.name}"):
+                for table in _file_pieces(path, eps, reading["columns"], reading["known"], reading["n_tasks"]):
+                    if not len(table):
+                        continue
+                    row_files = np.full(len(table), str(path), dtype=object)
+                    td, successor = _frames_to_tensordict(table, row_files, reading["columns"], meta.key_map,
+                                                          reading["next_done_is"])
+                    episode = table["episode_index"].to_numpy()
+                    first = np.r_[0, np.nonzero(np.diff(episode))[0] + 1]
+                    held = [by_index[int(i)] for i in episode[first]]
+                    timestamp = table["timestamp"].to_numpy()
+                    for name in reading["videos"]:
+                        _add_video_refs(td, meta, name, timestamp, successor, held)
+                    rows = np.concatenate([np.arange(starts[int(e["episode_index"])],
+                                                     starts[int(e["episode_index"])] + int(e["length"])) for e in held])
+                    yield torch.from_numpy(rows), td
+
+        def video_list(_frames):
+            return {"video_files": [p.relative_to(root).as_posix() for p in meta.video_files]}
+
+        lerobot_memmap.build(entry, n, chunks(), {"source": str(root.resolve()), "options": options,
+                                                  "files": states}, video_list)
+        meta.cache_built = True
+        pa.default_memory_pool().release_unused()  # the decoded pieces are gone: hand arrow's idle pages back
+        manifest = lerobot_memmap.read_manifest(entry)
+    else:
+        for rel in manifest["video_files"]:
+            path = root / rel
+            problem = "not found" if not path.is_file() else _mp4_problem(path)
+            if problem:
+                raise LeRobotFormatError(f"{path}: {problem}; the video is missing, truncated or corrupt: re-download "
+                                         "the dataset or re-record it, or load without video (video=False).")
+    meta.video_files[:] = [root / rel for rel in manifest["video_files"]]
+    meta.cache = entry
+    return lerobot_memmap.open_storage(entry)
 
 
 def _data_files(info: dict, episodes: list[dict]) -> list[str]:
@@ -206,80 +372,132 @@ def _check_totals(root: Path, info: dict, episodes: list[dict]) -> None:
         )
 
 
-def _read_frames(root: Path, info: dict, eps: list[dict], columns: dict, known: np.ndarray,
-                 n_tasks: int) -> tuple[pa.Table, np.ndarray]:
-    """The frames of ``eps`` sorted by (episode, frame), and the data file of each row.
+def _read_file(path: Path, eps: list[dict], columns: dict, known: np.ndarray, n_tasks: int) -> pa.Table:
+    """The frames of ``eps`` in one data file, sorted by (episode, frame), checked (see ``_check_frames``)."""
+    _check_schema(path, eps, columns)
+    table = read_parquet(path, columns=list(columns))
+    return _check_frames(path, table, eps, known, n_tasks, sort=True)
 
-    Checks (vectorised over whole columns): no rows of episodes that the episode index does not list, frame_index
-    steps by one within each episode, each episode's frame count, and task_index within the task list.
+
+def _file_pieces(path: Path, eps: list[dict], columns: dict, known: np.ndarray, n_tasks: int):
+    """The frames of ``eps`` in one data file as checked tables of whole episodes, about :data:`PIECE_ROWS` rows each.
+
+    The file is decoded :data:`PIECE_ROWS` rows at a time (so its decoded size never sits in memory at once) while it is
+    stored in (episode, frame) order, as lerobot writes it; a file in another order is read whole and sorted.
     """
-    by_file: dict[str, set[int]] = {}
-    for e, name in zip(eps, _data_files(info, eps), strict=True):
-        by_file.setdefault(name, set()).add(int(e["episode_index"]))
-    groups = {root / name: wanted for name, wanted in by_file.items()}
-    tables, files = [], []
-    for path, wanted in groups.items():
-        if not path.is_file():
-            raise LeRobotFormatError(
-                f"{path} not found (frames of episodes {sorted(wanted)}): re-download the dataset, or load the "
-                f"others with episodes=[...] leaving out {sorted(wanted)}."
-            )
-        names = read_parquet(path, schema_only=True).names
-        absent = [c for c in columns if c not in names]
-        if absent:
-            raise LeRobotFormatError(f"{path} lacks columns {absent} that meta/info.json declares; fix info.json's "
-                                     "features or pass exclude=[...] for them.")
-        table = read_parquet(path, columns=list(columns))
-        nulls = [c for c in DEFAULT_COLUMNS if table[c].null_count]
-        if nulls:
-            raise LeRobotFormatError(f"{path}: columns {nulls} have null entries; the file is corrupt: re-download "
-                                     "the dataset, or re-record it.")
-        present = pc.unique(table["episode_index"]).to_numpy()
-        unknown = np.setdiff1d(present, known)
-        if unknown.size:
-            raise LeRobotFormatError(
-                f"{path} holds frames of episodes {unknown[:10].tolist()} that the episode index (meta/episodes) does "
-                "not list; the episode index is incomplete: re-download the dataset, or rewrite it."
-            )
-        if not np.isin(present, np.fromiter(wanted, np.int64)).all():
-            table = table.filter(pc.is_in(table["episode_index"], pa.array(sorted(wanted), pa.int64())))
-        tables.append(table)
-        files.append(np.full(len(table), str(path), dtype=object))
+    _check_schema(path, eps, columns)
     try:
-        table = pa.concat_tables(tables)
-    except pa.ArrowInvalid as err:
-        raise LeRobotFormatError(f"{list(map(str, groups))}: the data files store different column types ({err}); "
-                                 "rewrite the dataset so that they agree with meta/info.json.") from err
-    row_files = np.concatenate(files)
+        batches = pq.ParquetFile(path).iter_batches(batch_size=PIECE_ROWS, columns=list(columns))
+        pending, seen, last = None, set(), (-1, -1)
+        for batch in batches:
+            piece = pa.Table.from_batches([batch])
+            episode, frame = piece["episode_index"].to_numpy(), piece["frame_index"].to_numpy()
+            if piece["episode_index"].null_count or piece["frame_index"].null_count or len(episode) == 0:
+                raise _Unordered
+            key = np.stack([episode, frame], 1)
+            if (tuple(key[0]) <= last) or (np.lexsort((frame, episode)) != np.arange(len(episode))).any():
+                raise _Unordered
+            last = tuple(key[-1])
+            piece = piece if pending is None else pa.concat_tables([pending, piece])
+            episode = piece["episode_index"].to_numpy()
+            cut = int(np.searchsorted(episode, episode[-1]))  # the last episode may go on in the next batch
+            pending = piece.slice(cut)
+            if cut:
+                yield _whole(path, piece.slice(0, cut), eps, known, n_tasks, seen)
+        if pending is not None and len(pending):
+            yield _whole(path, pending, eps, known, n_tasks, seen)
+    except LeRobotFormatError:
+        raise
+    except _Unordered:
+        yield _read_file(path, eps, columns, known, n_tasks)
+        return
+    except (pa.ArrowException, OSError) as err:
+        raise parquet_error(path, err) from err
+    unseen = [e for e in eps if int(e["episode_index"]) not in seen]
+    if unseen:
+        e = unseen[0]
+        raise LeRobotFormatError(f"{[str(path)]}: episode {e['episode_index']} has 0 frames but the episode index "
+                                 f"says {e['length']}; the data and meta/episodes disagree: re-download or rewrite.")
+
+
+class _Unordered(Exception):
+    """A data file not stored in (episode, frame) order: it is read whole instead of in pieces."""
+
+
+def _whole(path: Path, piece: pa.Table, eps: list[dict], known: np.ndarray, n_tasks: int, seen: set) -> pa.Table:
+    """``_check_frames`` on a piece of whole episodes, for the wanted episodes it holds."""
+    present = set(pc.unique(piece["episode_index"]).to_pylist())
+    mine = [e for e in eps if int(e["episode_index"]) in present]
+    seen.update(int(e["episode_index"]) for e in mine)
+    return _check_frames(path, piece, mine, known, n_tasks, sort=False)
+
+
+def _check_schema(path: Path, eps: list[dict], columns: dict) -> None:
+    """The data file exists and holds every declared column."""
+    if not path.is_file():
+        wanted = [int(e["episode_index"]) for e in eps]
+        raise LeRobotFormatError(
+            f"{path} not found (frames of episodes {wanted}): re-download the dataset, or load the "
+            f"others with episodes=[...] leaving out {wanted}."
+        )
+    names = read_parquet(path, schema_only=True).names
+    absent = [c for c in columns if c not in names]
+    if absent:
+        raise LeRobotFormatError(f"{path} lacks columns {absent} that meta/info.json declares; fix info.json's "
+                                 "features or pass exclude=[...] for them.")
+
+
+def _check_frames(path: Path, table: pa.Table, eps: list[dict], known: np.ndarray, n_tasks: int, *,
+                  sort: bool) -> pa.Table:
+    """The rows of ``eps`` in ``table`` (sorted by (episode, frame) when ``sort``), checked.
+
+    Checks (vectorised over whole columns): no nulls in the default columns, no rows of episodes that the episode
+    index does not list, frame_index steps by one within each episode, each episode's frame count, and task_index
+    within the task list. An episode's frames lie in one data file (v3.0 and v2.x), so the checks are per file.
+    """
+    wanted = [int(e["episode_index"]) for e in eps]
+    nulls = [c for c in DEFAULT_COLUMNS if table[c].null_count]
+    if nulls:
+        raise LeRobotFormatError(f"{path}: columns {nulls} have null entries; the file is corrupt: re-download "
+                                 "the dataset, or re-record it.")
+    present = pc.unique(table["episode_index"]).to_numpy()
+    unknown = np.setdiff1d(present, known)
+    if unknown.size:
+        raise LeRobotFormatError(
+            f"{path} holds frames of episodes {unknown[:10].tolist()} that the episode index (meta/episodes) does "
+            "not list; the episode index is incomplete: re-download the dataset, or rewrite it."
+        )
+    if not np.isin(present, np.array(wanted, np.int64)).all():
+        table = table.filter(pc.is_in(table["episode_index"], pa.array(wanted, pa.int64())))
     episode, frame = table["episode_index"].to_numpy(), table["frame_index"].to_numpy()
-    order = np.lexsort((frame, episode))
-    if not np.array_equal(order, np.arange(len(order))):
-        table, row_files = table.take(pa.array(order)), row_files[order]
-        episode, frame = episode[order], frame[order]
+    if sort:
+        order = np.lexsort((frame, episode))
+        if not np.array_equal(order, np.arange(len(order))):
+            table = table.take(pa.array(order))
+            episode, frame = episode[order], frame[order]
     step = np.diff(frame)
     bad = np.nonzero((episode[1:] == episode[:-1]) & (step != 1))[0]
     if bad.size:
         i = int(bad[0]) + 1
         what = f"frame_index {frame[i]} appears twice" if step[i - 1] == 0 else \
             f"frame_index jumps from {frame[i - 1]} to {frame[i]}"
-        raise LeRobotFormatError(f"{row_files[i]}: {what} in episode {episode[i]}; an episode's frames are numbered "
+        raise LeRobotFormatError(f"{path}: {what} in episode {episode[i]}; an episode's frames are numbered "
                                  "0, 1, 2, ...: re-record that episode, or leave it out with episodes=[...].")
     counts = dict(zip(*np.unique(episode, return_counts=True), strict=True))
     for e in eps:
         got, want = int(counts.get(int(e["episode_index"]), 0)), int(e["length"])
         if got != want:
-            where = sorted(set(row_files[episode == int(e["episode_index"])])) or list(groups)
-            raise LeRobotFormatError(f"{where}: episode {e['episode_index']} has {got} frames but the episode index "
-                                     f"says {want}; the data and meta/episodes disagree: re-download or rewrite.")
+            raise LeRobotFormatError(f"{[str(path)]}: episode {e['episode_index']} has {got} frames but the episode "
+                                     f"index says {want}; the data and meta/episodes disagree: re-download or rewrite.")
     task = table["task_index"].to_numpy()
     outside = (task < 0) | (task >= n_tasks)
     if outside.any():
         i = int(np.argmax(outside))
         raise LeRobotFormatError(
-            f"{row_files[i]}: task_index {task[i]} at episode {episode[i]}, frame {frame[i]} is not in the task list "
+            f"{path}: task_index {task[i]} at episode {episode[i]}, frame {frame[i]} is not in the task list "
             f"(meta/tasks holds {n_tasks} tasks, 0..{n_tasks - 1}); add the task to meta/tasks or re-record."
         )
-    return table, row_files
+    return table
 
 
 def _column(table: pa.Table, name: str, feature: dict, row_files: np.ndarray) -> np.ndarray:
@@ -358,12 +576,13 @@ def _frames_to_tensordict(table, row_files, columns, key_map, next_done_is) -> t
     return td, successor
 
 
-def _add_video_refs(td: TensorDict, meta: LeRobotMeta, name: str, table: pa.Table, successor: torch.Tensor) -> None:
-    """Store (file, time) references of a video feature for the frame and its successor."""
+def _add_video_refs(td: TensorDict, meta: LeRobotMeta, name: str, timestamp: np.ndarray, successor: torch.Tensor,
+                    episodes: list[dict]) -> None:
+    """Store (file, time) references of a video feature for the frames of ``episodes`` (in order) and successors."""
     info, root = meta.info, meta.root
     size = info.get("chunks_size", 1000)
     file_ids, offsets = {str(p): i for i, p in enumerate(meta.video_files)}, []
-    for e in meta.episodes:
+    for e in episodes:
         ep = int(e["episode_index"])
         if meta.version == V30:
             path = root / info["video_path"].format(video_key=name, chunk_index=e[f"videos/{name}/chunk_index"],
@@ -387,7 +606,7 @@ def _add_video_refs(td: TensorDict, meta: LeRobotMeta, name: str, table: pa.Tabl
         offsets.append((file_ids[str(path)], start, int(e["length"])))
     file = torch.cat([torch.full((length,), f, dtype=torch.int64) for f, _, length in offsets])
     start = torch.cat([torch.full((length,), s, dtype=torch.float64) for _, s, length in offsets])
-    time = start + torch.from_numpy(table["timestamp"].to_numpy().astype(np.float64))
+    time = start + torch.from_numpy(timestamp.astype(np.float64))
     key = feature_to_key(name, meta.key_map)
     key = key if isinstance(key, tuple) else (key,)
     ref = TensorDict({"file": file, "time": time}, batch_size=[len(file)])

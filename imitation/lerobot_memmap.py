@@ -1,0 +1,155 @@
+"""A memory-mapped cache of a dataset's frames: a TorchRL ``LazyMemmapStorage`` dump, built once, reused until the
+files it was built from change.
+
+A cache entry is a folder holding what ``LazyMemmapStorage.dumps`` writes (``storage_metadata.json`` and a
+tensordict memmap: ``meta.json`` and one raw ``.memmap`` file per tensor) plus :data:`MANIFEST` (what it was built
+from). It is written under a temporary name and renamed into place, so a reader sees a complete entry or none, and a
+killed build leaves only a ``*.tmp-*`` folder. It is rebuilt when the fingerprint of its inputs (every input file's
+path, size and mtime, and the load options) differs from the manifest's.
+
+Rows are written with ``os.pwrite`` rather than through the mapping, so building keeps the written pages in the page
+cache and out of the builder's resident memory; sampling maps only the pages it reads.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyMemmapStorage
+
+#: The manifest file of a cache entry; bump :data:`CACHE_LAYOUT` when what a cache stores changes.
+MANIFEST = "rlblocks-cache.json"
+CACHE_LAYOUT = 1
+
+
+def default_cache_dir() -> Path:
+    """``$RLBLOCKS_CACHE`` if set, else ``$XDG_CACHE_HOME/rlblocks`` (``~/.cache/rlblocks``)."""
+    if os.environ.get("RLBLOCKS_CACHE"):
+        return Path(os.environ["RLBLOCKS_CACHE"]).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME", "~/.cache")).expanduser() / "rlblocks"
+
+
+def file_states(root: Path, paths: Iterable[Path]) -> list[list]:
+    """``[relative path, size, mtime_ns]`` of each file, sorted: what a cache built from them depends on.
+
+    A missing file gets ``None`` for both (so a cache is never taken for it; the build then names what is missing).
+    """
+    out = []
+    for path in sorted(set(paths)):
+        try:
+            st = path.stat()
+            out.append([path.relative_to(root).as_posix(), st.st_size, st.st_mtime_ns])
+        except FileNotFoundError:
+            out.append([path.relative_to(root).as_posix(), None, None])
+    return out
+
+
+def fingerprint(**parts) -> str:
+    """A sha256 of the JSON of ``parts`` (sorted keys)."""
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def entry_dir(cache_dir: Path, root: Path, options: dict) -> Path:
+    """Where the cache of ``root`` loaded with ``options`` lives: ``<cache_dir>/<root name>-<hash>/<options hash>``."""
+    where = hashlib.sha256(str(root.resolve()).encode()).hexdigest()[:12]
+    return Path(cache_dir) / f"{root.resolve().name}-{where}" / fingerprint(layout=CACHE_LAYOUT, **options)[:16]
+
+
+def read_manifest(entry: Path) -> dict | None:
+    """The manifest of a complete cache entry, or None (absent, unreadable, or not one)."""
+    try:
+        manifest = json.loads((entry / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return None
+    return manifest if isinstance(manifest, dict) and manifest.get("layout") == CACHE_LAYOUT else None
+
+
+def open_storage(entry: Path) -> tuple[LazyMemmapStorage, TensorDictBase]:
+    """The cached frames as a ``LazyMemmapStorage`` (nothing copied: it maps the entry's files) and as a TensorDict."""
+    n = json.loads((entry / "storage_metadata.json").read_text())["len"]
+    storage = LazyMemmapStorage(n, scratch_dir=entry, existsok=True, auto_cleanup=False)
+    storage.loads(entry)
+    return storage, TensorDict.load_memmap(entry)
+
+
+def build(entry: Path, n: int, chunks: Iterable[tuple[Sequence[int] | slice, TensorDictBase]], manifest: dict,
+          on_built: Callable[[TensorDictBase], dict] | None = None) -> None:
+    """Write ``n`` rows from ``chunks`` (``(rows, frames)`` pairs, rows covering 0..n-1 once) as a cache at ``entry``.
+
+    The entry is built under ``<entry>.tmp-<id>`` and renamed into place; a stale entry at ``entry`` is replaced
+    (moved aside, then removed). On any error the temporary folder is removed and nothing at ``entry`` changes.
+    ``on_built(frames)`` may add fields to the manifest from the finished frames.
+    """
+    entry.parent.mkdir(parents=True, exist_ok=True)
+    tmp = entry.with_name(f"{entry.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        frames, written = None, 0
+        for rows, chunk in chunks:
+            if frames is None:
+                frames = chunk[:1].expand(n).memmap_like(prefix=tmp)
+            _write_rows(frames, rows, chunk)
+            written += len(chunk)
+        if frames is None or written != n:
+            raise RuntimeError(f"building {entry}: the chunks held {written} rows, not {n}.")
+        (tmp / "storage_metadata.json").write_text(json.dumps({"metadata": {}, "is_pytree": False, "len": n}))
+        extra = on_built(frames) if on_built is not None else {}
+        (tmp / MANIFEST).write_text(json.dumps({**manifest, **extra, "layout": CACHE_LAYOUT}, indent=1))
+        del frames
+        _swap_in(tmp, entry)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _write_rows(frames: TensorDictBase, rows, chunk: TensorDictBase) -> None:
+    """``frames[rows] = chunk`` with ``os.pwrite`` into each leaf's file (contiguous runs of rows at once)."""
+    if isinstance(rows, slice):
+        runs = [(rows.start, 0, rows.stop - rows.start)]
+    else:
+        rows = torch.as_tensor(rows, dtype=torch.int64)
+        breaks = torch.nonzero(rows[1:] != rows[:-1] + 1).squeeze(-1) + 1
+        bounds = [0, *breaks.tolist(), len(rows)]
+        runs = [(int(rows[a]), a, b - a) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    for key, target in frames.items(include_nested=True, leaves_only=True):
+        values = chunk.get(key).contiguous()
+        if values.dtype != target.dtype or values.shape[1:] != target.shape[1:]:
+            raise TypeError(f"chunk entry {key!r} is {values.dtype}{list(values.shape[1:])}, the cache holds "
+                            f"{target.dtype}{list(target.shape[1:])}: every chunk must share the first one's layout.")
+        raw = values.view(torch.uint8).reshape(len(values), -1).numpy() if values.numel() else None
+        width = target[0].numel() * target.element_size()
+        fd = os.open(target.filename, os.O_WRONLY)
+        try:
+            for dest, src, count in runs:
+                if raw is not None:
+                    os.pwrite(fd, raw[src:src + count].tobytes(), dest * width)
+        finally:
+            os.close(fd)
+
+
+def _swap_in(tmp: Path, entry: Path) -> None:
+    """Rename the finished ``tmp`` to ``entry``; a stale ``entry`` is moved aside and removed; a concurrent builder's
+    equal entry wins (ours is removed)."""
+    try:
+        os.rename(tmp, entry)
+        return
+    except OSError:
+        if not entry.exists():
+            raise
+    stale = entry.with_name(f"{entry.name}.stale-{uuid.uuid4().hex[:8]}")
+    os.rename(entry, stale)
+    try:
+        os.rename(tmp, entry)
+    except OSError:
+        if not entry.exists():
+            os.rename(stale, entry)
+            raise
+        shutil.rmtree(tmp, ignore_errors=True)
+    shutil.rmtree(stale, ignore_errors=True)
