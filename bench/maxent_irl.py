@@ -43,9 +43,9 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from rlblocks.envs import TabularMDPEnv, gridworld
-from rlblocks.imitation.maxent_irl import empirical_visitation, expert_occupancy, maxent_irl
-from rlblocks.planning import TabularMDP, policy_evaluation, value_iteration
-from rlblocks.planning.soft import soft_value_iteration, state_action_visitation
+from rlblocks.imitation.maxent_irl import empirical_visitation, maxent_irl
+from rlblocks.planning import TabularMDP, occupancy, policy_evaluation, value_iteration
+from rlblocks.planning.soft import soft_value_iteration
 
 CLIFF = [".......", ".......", ".......", "SXXXXXG"]
 F64 = torch.float64
@@ -125,7 +125,7 @@ def setting_discounted(args):
     mdp = gridworld(CLIFF, slip=0.1, gamma=0.9, dtype=F64)
     S, A = mdp.num_states, mdp.num_actions
     expert = soft_value_iteration(mdp, temperature=args.tau_expert, method="policy")["policy"]
-    d_e = expert_occupancy(mdp, expert)
+    d_e = occupancy(mdp, expert, episodic=True)
     J = lambda pi: (mdp.initial * policy_evaluation(mdp, pi)["value"]).sum().item()  # noqa: E731
     j_e, j_star = J(expert), J(value_iteration(mdp)["policy"])
     demos = sample_rollouts(mdp, expert, args.demos, seed=0)
@@ -168,7 +168,7 @@ def setting_finite(args):
     r = torch.where(kind == ord("G"), 1.0, torch.where(kind == ord("X"), -1.0, 0.0)).to(F64)
     mdp = TabularMDP(grid.P, r[:, None].expand(S, A), 1.0, grid.initial)  # no terminal: goal and pits absorb
     expert = soft_value_iteration(mdp, temperature=args.tau_expert, horizon=H)["policy"]
-    n_e = expert_occupancy(mdp, expert, horizon=H)
+    n_e = occupancy(mdp, expert, horizon=H, episodic=True)
     j_e = (n_e * mdp.R).sum().item()
     obs, acts = sample_finite(mdp, expert, args.demos, seed=0)
     demos = list(zip(obs[:, :H], acts, strict=True))
@@ -177,7 +177,7 @@ def setting_finite(args):
     demo_ratio[f"{args.demos} sampled episodes"] = (empirical_visitation(demos, S, A, horizon=H) * mdp.R).sum() / j_e
 
     def figures(pi, lib, name, wall, iters):
-        n = state_action_visitation(mdp, torch.as_tensor(pi, dtype=F64))
+        n = occupancy(mdp, torch.as_tensor(pi, dtype=F64), episodic=True)
         return [f"B finite H={H} r(s)", name, lib, f"{float(demo_ratio[name]):.4f}",
                 f"{(n * mdp.R).sum().item() / j_e:.4f}", "",
                 f"{(n - n_e).abs().max().item() / H:.2e}", str(iters), f"{wall:.2f}"]

@@ -7,7 +7,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from ..planning.tabular import TabularMDP
+from ..planning.tabular_mdp import TabularMDP
 
 __all__ = ["plot_gridworld"]
 

@@ -13,13 +13,7 @@ from .lerobot import (
     stats_transform,
     write_lerobot,
 )
-from .maxent_irl import (
-    empirical_visitation,
-    expert_feature_expectations,
-    expert_occupancy,
-    maxent_irl,
-    maxent_irl_objective,
-)
+from .maxent_irl import empirical_visitation, expert_feature_expectations, maxent_irl, maxent_irl_objective
 from .maxent_irl_continuous import discounted_returns, feature_expectations, maxent_irl_continuous, ppo_update
 from .maxent_irl_features import (
     LinearReward,
@@ -60,7 +54,6 @@ __all__ = [
     "empirical_visitation",
     "evaluate_policy",
     "expert_feature_expectations",
-    "expert_occupancy",
     "fetch_reach_expert",
     "load_lerobot",
     "maxent_irl",

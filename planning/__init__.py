@@ -1,4 +1,9 @@
-"""Planning on known models: tabular dynamic programming (and, as they land, LQR, iLQR, optimism)."""
+"""Planning and control on known or learned models.
+
+The TabularMDP and its dynamic programming (evaluation, occupancy, value and policy iteration, soft value iteration),
+conservative policy iteration, optimism and posterior sampling in unknown MDPs (UCRL2, PSRL and their regret),
+planning with a generative model, LQR and iLQR, learned dynamics and the model-based TorchRL env with CEM.
+"""
 
 from .box_qp import box_qp
 from .cpi import (
@@ -29,22 +34,22 @@ from .extended_vi import (
     l1_optimistic_transition,
     ucrl2_confidence,
 )
-from .ilqr import ilqr
-from .learned_model import DynamicsModel, collect_transitions, fit_dynamics, transition_tensors
-from .linear_solve import bicgstab
-from .linearize import linearize, quadratize, quadratize_final
-from .lqr import dare_residual, lqr
-from .model_based import (
+from .generative_model import (
     empirical_mdp,
     generative_model_curve,
     loglog_slope,
     plan_with_generative_model,
     sample_transitions,
 )
+from .ilqr import ilqr
+from .learned_model import DynamicsModel, collect_transitions, fit_dynamics, transition_tensors
+from .linalg import bicgstab
+from .linearize import linearize, quadratize, quadratize_final
+from .lqr import dare_residual, lqr
 from .optimism import PSRL, UCRL2, EpisodicLearner, EpsilonGreedyQLearning
 from .regret import DirectSampler, run_episodic
-from .soft import soft_bellman_optimality, soft_value_iteration, state_action_visitation
-from .tabular import TabularMDP
+from .soft import soft_bellman_optimality, soft_value_iteration
+from .tabular_mdp import TabularMDP
 
 _MODEL_ENV = ("ModelEnv", "cem_planner", "pendulum_observation", "pendulum_state")
 
@@ -106,7 +111,6 @@ __all__ = [
     "sample_transitions",
     "soft_bellman_optimality",
     "soft_value_iteration",
-    "state_action_visitation",
     "transition_tensors",
     "ucrl2_confidence",
     "value_iteration",

@@ -21,7 +21,7 @@ from tensordict import NonTensorData, TensorDict
 from torch import Tensor
 
 from .evaluation import as_policy, bellman_optimality, check_discounted, greedy, policy_evaluation, q_values
-from .tabular import TabularMDP
+from .tabular_mdp import TabularMDP
 
 __all__ = ["value_iteration", "policy_iteration"]
 

@@ -5,7 +5,10 @@ Notation (Puterman 1994; Kakade & Langford 2002): for a policy ``pi[*B, S, A]``,
 * ``r^pi(s) = sum_a pi(a|s) r(s,a)`` and ``P^pi(s'|s) = sum_a pi(a|s) P(s'|s,a)``;
 * ``V^pi = (I - gamma P^pi)^{-1} r^pi``; ``Q^pi(s,a) = r(s,a) + gamma sum_s' P(s'|s,a) V^pi(s')``;
 * ``A^pi = Q^pi - V^pi``; the discounted occupancy ``d^pi(s,a) = (1-gamma) sum_t gamma^t Pr(s_t=s, a_t=a)``,
-  i.e. ``d^pi_S = (1-gamma) (I - gamma P^pi^T)^{-1} mu`` and ``d^pi(s,a) = d^pi_S(s) pi(a|s)``;
+  i.e. ``d^pi_S = (1-gamma) (I - gamma P^pi^T)^{-1} mu`` and ``d^pi(s,a) = d^pi_S(s) pi(a|s)``, and over a finite
+  horizon ``T`` the expected counts ``N^pi(s,a) = sum_{t<T} gamma^t Pr(s_t=s, a_t=a)`` (:func:`occupancy`: the one
+  exact visitation of a policy; the empirical one of demonstrations is
+  :func:`rlblocks.imitation.empirical_visitation`);
 * the performance difference lemma: ``J(pi') - J(pi) = 1/(1-gamma) E_{(s,a) ~ d^{pi'}} [A^pi(s,a)]``
   with ``J(pi) = mu^T V^pi``.
 """
@@ -18,8 +21,8 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
-from .linear_solve import bicgstab
-from .tabular import TabularMDP
+from .linalg import bicgstab
+from .tabular_mdp import TabularMDP
 
 __all__ = [
     "as_policy",
@@ -189,24 +192,70 @@ def advantage(mdp: TabularMDP, policy: Tensor, value: Tensor | None = None) -> T
     return q_values(mdp, value) - value.unsqueeze(-1)
 
 
-def occupancy(mdp: TabularMDP, policy: Tensor) -> Tensor:
-    """The normalised discounted state-action occupancy ``d^pi[*B, S, A]`` (sums to one), exactly.
+def occupancy(
+    mdp: TabularMDP, policy: Tensor, *, horizon: int | None = None, episodic: bool = False, per_step: bool = False
+) -> Tensor:
+    """The exact state-action visitation of ``policy`` from ``mdp.initial``: discounted or over a finite horizon.
 
-    Solves ``(I - gamma P^pi^T) d_S = (1 - gamma) mu`` (dense LU, or BiCGSTAB on a sparse MDP), then
-    ``d(s,a) = d_S(s) pi(a|s)``. It satisfies ``d_S = (1-gamma) mu + gamma P^pi^T d_S``.
+    Args:
+        policy: ``[*B, S, A]`` probabilities or ``[*B, S]`` actions (stationary), or ``[*B, T, S, A]``
+            (time-indexed, as the finite-horizon :func:`~rlblocks.planning.soft_value_iteration` returns; implies
+            ``horizon = T``).
+        horizon: None with a stationary policy: the normalised discounted occupancy
+            ``d(s,a) = (1-gamma) sum_t gamma^t Pr(s_t=s, a_t=a)`` (sums to one; gamma < 1), from
+            ``(I - gamma P^pi^T) d_S = (1 - gamma) mu`` (dense LU, or BiCGSTAB on a sparse MDP) and
+            ``d(s,a) = d_S(s) pi(a|s)``; it satisfies ``d_S = (1-gamma) mu + gamma P^pi^T d_S``. Otherwise the
+            expected discounted counts ``N(s,a) = sum_{t<T} gamma^t Pr(s_t=s, a_t=a)`` of the forward pass
+            (Ziebart et al. 2008, Algorithm 1, steps 4-6; summing to ``T`` when gamma = 1 and nothing terminates).
+        episodic: ``mdp.terminal`` states end the episode and receive no visitation (the discounted occupancy then
+            sums to ``1 - E[gamma^{T_end}]`` rather than 1, and the counts to the expected episode length); False:
+            they are ordinary absorbing states.
+        per_step: finite horizon only: return the undiscounted ``Pr(s_t=s, a_t=a)`` as ``[*B, T, S, A]``.
+
+    Returns:
+        ``[*B, S, A]`` (or ``[*B, T, S, A]`` with ``per_step``), in the MDP's dtype.
     """
-    check_discounted(mdp)
-    pi = as_policy(mdp, policy)
-    g = _gamma(mdp, 1)
-    rhs = (1 - g) * mdp.initial
-    if mdp.is_sparse:
-        d_s, _, rel = bicgstab(lambda x: x - g * mdp.expected_prev(x.unsqueeze(-1) * pi), rhs)
-        _warn_if_unsolved(rel, "occupancy")
-    else:
-        eye = torch.eye(mdp.num_states, dtype=mdp.dtype, device=mdp.device)
-        m = eye - g.unsqueeze(-1) * mdp.policy_matrix(pi).transpose(-1, -2)
-        d_s = torch.linalg.solve(m, rhs)
-    return d_s.unsqueeze(-1) * pi
+    B, S, A = tuple(mdp.batch_shape), mdp.num_states, mdp.num_actions
+    timed = policy.dim() == len(B) + 3
+    live = (~mdp.terminal).to(mdp.dtype) if episodic and mdp.terminal is not None else None
+    if horizon is None and not timed:
+        if per_step:
+            raise ValueError("per_step needs a finite horizon")
+        check_discounted(mdp)
+        pi = as_policy(mdp, policy)
+        g = _gamma(mdp, 1)
+        rhs = (1 - g) * mdp.initial
+        if mdp.is_sparse:
+            d_s, _, rel = bicgstab(lambda x: x - g * mdp.expected_prev(x.unsqueeze(-1) * pi), rhs)
+            _warn_if_unsolved(rel, "occupancy")
+        else:
+            eye = torch.eye(mdp.num_states, dtype=mdp.dtype, device=mdp.device)
+            m = eye - g.unsqueeze(-1) * mdp.policy_matrix(pi).transpose(-1, -2)
+            d_s = torch.linalg.solve(m, rhs)
+        d = d_s.unsqueeze(-1) * pi
+        return d if live is None else d * live.unsqueeze(-1)
+    policy = policy.to(device=mdp.device, dtype=mdp.dtype)
+    if tuple(policy.shape[: len(B)]) != B or tuple(policy.shape[-2:]) != (S, A) or policy.dim() not in (
+        len(B) + 2, len(B) + 3
+    ):
+        raise ValueError(f"policy must be [*B, S, A] = {mdp.shape} or [*B, T, S, A]; got {tuple(policy.shape)}")
+    if timed and horizon is not None and policy.shape[-3] != horizon:
+        raise ValueError(f"policy has {policy.shape[-3]} time steps but horizon={horizon}; pass one of them")
+    T = policy.shape[-3] if timed else int(horizon)
+    if T < 1:
+        raise ValueError(f"horizon must be >= 1; got {T}")
+    d = mdp.initial if live is None else mdp.initial * live
+    steps = []
+    for t in range(T):
+        x = d.unsqueeze(-1) * (policy.select(len(B), t) if timed else policy)
+        steps.append(x)
+        if t + 1 < T:
+            d = mdp.expected_prev(x) if live is None else mdp.expected_prev(x) * live
+    per = torch.stack(steps, len(B))
+    if per_step:
+        return per
+    disc = mdp.gamma.reshape(*B, 1).pow(torch.arange(T, dtype=mdp.dtype, device=mdp.device))
+    return (per * disc.reshape(*B, T, 1, 1)).sum(len(B))
 
 
 def performance_difference(mdp: TabularMDP, policy: Tensor, new_policy: Tensor) -> TensorDict:

@@ -35,17 +35,10 @@ from torch import Tensor
 from torch.func import vmap
 
 from .box_qp import box_qp
+from .linalg import mT, mv
 from .linearize import batched, linearize, quadratize, quadratize_final
 
 __all__ = ["ilqr"]
-
-
-def _mT(M: Tensor) -> Tensor:
-    return M.transpose(-1, -2)
-
-
-def _mv(M: Tensor, v: Tensor) -> Tensor:
-    return (M @ v.unsqueeze(-1)).squeeze(-1)
 
 
 def _total_cost(cost, final_cost, x: Tensor, u: Tensor, vectorized: bool) -> Tensor:
@@ -99,7 +92,7 @@ def _rollout(f, x0, ubar, lo, hi, xbar=None, G=None, k=None, alpha=None):
     """States ``[M, T+1, n]`` and controls ``[M, T, m]`` of ``u_t = clip(ubar_t + alpha k_t + G_t (x_t - xbar_t))``."""
     xs, us, x = [x0], [], x0
     if G is not None:  # u_t = c_t + G_t x_t
-        c = (ubar + alpha[:, None, None] * k - _mv(G, xbar[:, :-1])).unsqueeze(-1)
+        c = (ubar + alpha[:, None, None] * k - mv(G, xbar[:, :-1])).unsqueeze(-1)
         cs, Gs = c.unbind(1), G.unbind(1)  # per-step views made once (cheaper than indexing every step)
     ubars, los, his = ubar.unbind(1), lo.unbind(1), hi.unbind(1)
     for t in range(ubar.shape[-2]):
@@ -151,10 +144,10 @@ def _backward(d: dict[str, Tensor], ubar, lo, hi, mu, k_warm, bounded: bool):
     fx, fu = d["fx"], d["fu"]
     M, T, n, m = *fu.shape[:2], *fu.shape[-2:]
     F = torch.cat([fx, fu], -1)  # [M, T, n, n+m]
-    FT = _mT(F).contiguous()
+    FT = mT(F).contiguous()
     Faug = torch.zeros(M, T, 1 + n, 1 + n + m, dtype=F.dtype, device=F.device)
     Faug[..., 0, 0], Faug[..., 1:, 1:] = 1, F
-    lzz = torch.cat([torch.cat([d["lxx"], _mT(d["lux"])], -1), torch.cat([d["lux"], d["luu"]], -1)], -2)
+    lzz = torch.cat([torch.cat([d["lxx"], mT(d["lux"])], -1), torch.cat([d["lux"], d["luu"]], -1)], -2)
     laug = torch.cat([torch.cat([d["lx"], d["lu"]], -1).unsqueeze(-1), lzz], -1)  # [M, T, n+m, 1+n+m]
     V = torch.cat([d["lfx"].unsqueeze(-1), d["lfxx"]], -1)  # [V_x | V_xx]
     eye_m = torch.eye(m, dtype=F.dtype, device=F.device)
@@ -183,15 +176,15 @@ def _backward(d: dict[str, Tensor], ubar, lo, hi, mu, k_warm, bounded: bool):
         if bounded:
             W = _clip_gains(W, L, Qu_aug, dlo_t, dhi_t, k_warm_t)
         Z = torch.baddbmm(Qu_aug, Quu, W)  # [Q_uu k + Q_u | Q_uu G + Q_ux]
-        V = torch.baddbmm(torch.baddbmm(Q.narrow(1, 0, n).narrow(2, 0, 1 + n), _mT(W[..., 1:]), Z),
-                          _mT(Qu_aug[..., 1:]), W)
+        V = torch.baddbmm(torch.baddbmm(Q.narrow(1, 0, n).narrow(2, 0, 1 + n), mT(W[..., 1:]), Z),
+                          mT(Qu_aug[..., 1:]), W)
         Vxx = V[..., 1:]
-        V = torch.cat([V[..., :1], (Vxx + _mT(Vxx)).mul_(0.5)], -1)
+        V = torch.cat([V[..., :1], (Vxx + mT(Vxx)).mul_(0.5)], -1)
         Ws[t], Qs[t], bads[t] = W, Qu, bad.reshape(M, -1)
     W, Qu = torch.stack(Ws, 1), torch.stack(Qs, 1)
     k, G = W[..., 0], W[..., 1:]
     dV1 = (k * Qu[..., 0]).sum((-1, -2))
-    dV2 = 0.5 * (k * _mv(Qu[..., 1 + n :], k)).sum((-1, -2))
+    dV2 = 0.5 * (k * mv(Qu[..., 1 + n :], k)).sum((-1, -2))
     return G, k, dV1, dV2, torch.cat(bads, -1).any(-1) | ~torch.isfinite(dV1 + dV2)
 
 
@@ -201,7 +194,7 @@ def _clip_gains(W: Tensor, L: Tensor | None, Qu_aug: Tensor, lo: Tensor, hi: Ten
         k0 = W[..., :1]
         k = torch.clamp(k0, lo.unsqueeze(-1), hi.unsqueeze(-1))
         return torch.cat([k, W[..., 1:] * (k == k0)], -1)
-    k, free, Lf = box_qp(L @ _mT(L), Qu_aug[..., 0], lo, hi, k_warm, unconstrained=W[..., 0])
+    k, free, Lf = box_qp(L @ mT(L), Qu_aug[..., 0], lo, hi, k_warm, unconstrained=W[..., 0])
     return torch.cat([k.unsqueeze(-1), -torch.cholesky_solve(Qu_aug[..., 1:] * free.unsqueeze(-1), Lf)], -1)
 
 
@@ -366,5 +359,5 @@ def ilqr(
         idx = stale.nonzero().squeeze(-1)
         if idx.numel():  # gains about the final trajectory
             backward(idx, "in the backward pass for the final gains")
-        out.update(K=-G, k=u - _mv(G, x[:, :-1]))
+        out.update(K=-G, k=u - mv(G, x[:, :-1]))
     return TensorDict({key: v.reshape(batch + v.shape[1:]) for key, v in out.items()}, batch_size=batch)

@@ -31,7 +31,7 @@ def _flat(*tensors: Tensor) -> tuple[tuple[int, ...], list[Tensor]]:
     return tuple(lead), [t.expand(*lead, t.shape[-1]).reshape(-1, t.shape[-1]) for t in tensors]
 
 
-def hessian(fn: Callable, argnums=0) -> Callable:
+def _hessian(fn: Callable, argnums=0) -> Callable:
     # reverse-over-reverse: torch.func.hessian is forward-over-reverse, whose first use imports torch's jvp
     # decompositions through torch.jit.script (a FutureWarning in torch 2.14); for the few inputs here both are cheap
     return jacrev(jacrev(fn, argnums=argnums), argnums=argnums)
@@ -125,5 +125,5 @@ def quadratize_final(final_cost: Callable, x: Tensor, *, vectorized: bool = Fals
         lx = lx.detach()
     else:
         c = _scalar(final_cost)
-        lx, lxx = vmap(grad(c))(xf), vmap(hessian(c))(xf)
+        lx, lxx = vmap(grad(c))(xf), vmap(_hessian(c))(xf)
     return lx.reshape(*lead, *lx.shape[1:]), lxx.reshape(*lead, *lxx.shape[1:])

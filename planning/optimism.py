@@ -162,7 +162,7 @@ class PSRL(EpisodicLearner):
     def sample_mdp(self) -> tuple[Tensor, Tensor]:
         """One posterior draw per run: ``(P [B, S, A, S], R [B, S, A])``."""
         # imported here: rlblocks.modules imports rlblocks.envs, which imports this package (a cycle at import time)
-        from ..modules.thompson import sample_beta, sample_gamma
+        from ..modules.bandits.thompson import sample_beta, sample_gamma
 
         alpha, a, b = self.posterior()
         g = sample_gamma(alpha, self.generator)

@@ -13,9 +13,9 @@ Cumulative regret after ``k`` episodes is the cumulative sum over episodes. Two 
 * ``backend="env"``: a :class:`~rlblocks.envs.TabularMDPEnv` (a TorchRL env) with ``num_envs = B``, reset each episode
   and stepped ``H`` times through ``env.step`` (TorchRL's TensorDict path);
 * ``backend="direct"``: :class:`DirectSampler`, which draws by inversion from the same cumulative tables
-  (:func:`~rlblocks.envs.tabular.cdf_table`) with a ``torch.Generator`` seeded like the env's, consuming one uniform
-  per run at each reset and each step as the env does, so for the same ``seed`` it reproduces the env's states
-  draw for draw (a test checks it) at a fraction of the per-step cost.
+  (:func:`~rlblocks.envs.tabular_mdp_env.cdf_table`) with a ``torch.Generator`` seeded like the env's, consuming one
+  uniform per run at each reset and each step as the env does, so for the same ``seed`` it reproduces the env's
+  states draw for draw (a test checks it) at a fraction of the per-step cost.
 
 Actions are drawn by inversion from ``pi_k[b, h, s]`` with a second generator (seed ``seed + 1``; ``H x B``
 uniforms per episode, row ``h`` for step ``h``), also for deterministic policies (the draw then returns the chosen
@@ -32,7 +32,7 @@ from torch import Tensor
 
 from .extended_vi import backward_induction, evaluate_finite_horizon
 from .optimism import EpisodicLearner
-from .tabular import TabularMDP
+from .tabular_mdp import TabularMDP
 
 __all__ = ["DirectSampler", "run_episodic"]
 
@@ -48,7 +48,7 @@ class DirectSampler:
 
     def __init__(self, mdp: TabularMDP, num_runs: int, *, seed: int) -> None:
         # imported here: rlblocks.envs imports this package (a cycle at import time)
-        from ..envs.tabular import cdf_table, sample_from_table
+        from ..envs.tabular_mdp_env import cdf_table, sample_from_table
 
         self._sample = sample_from_table
         if mdp.is_sparse:
@@ -83,7 +83,7 @@ class _EnvSampler:
     """The same interface over a TorchRL :class:`~rlblocks.envs.TabularMDPEnv`."""
 
     def __init__(self, mdp: TabularMDP, num_runs: int, *, seed: int) -> None:
-        from ..envs.tabular import TabularMDPEnv
+        from ..envs.tabular_mdp_env import TabularMDPEnv
 
         self.env = TabularMDPEnv(mdp, num_envs=None if mdp.batch_shape else num_runs, seed=seed)
         if tuple(self.env.batch_size) != (num_runs,):

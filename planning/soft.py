@@ -1,4 +1,4 @@
-"""Soft (maximum-entropy) value iteration and the state-action visitation of its policy, on a TabularMDP.
+"""Soft (maximum-entropy) value iteration on a TabularMDP: the backward pass of MaxEnt IRL.
 
 With temperature ``tau > 0`` the soft Bellman optimality operator is (Ziebart 2010, eqs. 9.1-9.3; Haarnoja et
 al. 2017; Geist, Scherrer & Pietquin 2019, "A theory of regularized MDPs")
@@ -22,10 +22,10 @@ Episodes: when ``episodic`` and the MDP marks ``terminal`` states, reaching one 
 there (no entropy accrues after the end), rewards at terminal states are ignored, and terminal states get no
 visitation. With ``episodic=False`` they are ordinary absorbing states.
 
-Visitation (the forward pass of Ziebart et al. 2008, Algorithm 1): ``D_0 = mu``,
-``D_{t+1}(s') = sum_{s,a} D_t(s) pi_t(a|s) P(s'|s,a)``; finite-horizon counts are
-``N(s,a) = sum_{t<T} gamma^t D_t(s) pi_t(a|s)`` (summing to ``T`` when gamma = 1 and nothing terminates);
-the discounted one is :func:`rlblocks.planning.occupancy`, ``d(s,a) = (1-gamma) sum_t gamma^t Pr(s_t=s, a_t=a)``.
+The visitation of the soft policy (the forward pass of Ziebart et al. 2008, Algorithm 1: ``D_0 = mu``,
+``D_{t+1}(s') = sum_{s,a} D_t(s) pi_t(a|s) P(s'|s,a)``, counts ``N(s,a) = sum_{t<T} gamma^t D_t(s) pi_t(a|s)``; or
+the discounted ``d(s,a) = (1-gamma) sum_t gamma^t Pr(s_t=s, a_t=a)``) is :func:`rlblocks.planning.occupancy`, with
+the same ``episodic`` flag.
 """
 
 from __future__ import annotations
@@ -36,11 +36,11 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
-from .evaluation import check_discounted, occupancy
-from .linear_solve import bicgstab
-from .tabular import TabularMDP
+from .evaluation import check_discounted
+from .linalg import bicgstab
+from .tabular_mdp import TabularMDP
 
-__all__ = ["soft_bellman_optimality", "soft_value_iteration", "state_action_visitation"]
+__all__ = ["soft_bellman_optimality", "soft_value_iteration"]
 
 
 def _temperature(mdp: TabularMDP, temperature: float | Tensor) -> Tensor:
@@ -190,53 +190,3 @@ def soft_value_iteration(
          "residual": (v_new - v).abs().amax(-1), "converged": done},
         batch_size=mdp.batch_shape,
     )
-
-
-def state_action_visitation(
-    mdp: TabularMDP, policy: Tensor, *, horizon: int | None = None, episodic: bool = True, per_step: bool = False
-) -> Tensor:
-    """The state-action visitation of ``policy`` from ``mdp.initial``.
-
-    Args:
-        policy: ``[*B, S, A]`` (stationary) or ``[*B, T, S, A]`` (time-indexed, as the finite-horizon
-            :func:`soft_value_iteration` returns; implies ``horizon = T``).
-        horizon: None with a stationary policy: the normalised discounted occupancy
-            ``d(s,a) = (1-gamma) sum_t gamma^t Pr(s_t=s, a_t=a)`` (:func:`rlblocks.planning.occupancy`, exact).
-            Otherwise the expected discounted counts ``N(s,a) = sum_{t<T} gamma^t Pr(s_t=s, a_t=a)`` of the
-            forward pass (Ziebart et al. 2008, Algorithm 1, steps 4-6).
-        episodic: terminal states end the episode and receive no visitation (the discounted occupancy then sums
-            to ``1 - E[gamma^{T_end}]`` rather than 1, and the counts to the expected episode length).
-        per_step: finite horizon only: return the undiscounted ``Pr(s_t=s, a_t=a)`` as ``[*B, T, S, A]``.
-
-    Returns:
-        ``[*B, S, A]`` (or ``[*B, T, S, A]`` with ``per_step``), in the MDP's dtype.
-    """
-    B, S, A = tuple(mdp.batch_shape), mdp.num_states, mdp.num_actions
-    policy = policy.to(device=mdp.device, dtype=mdp.dtype)
-    timed = policy.dim() == len(B) + 3
-    if tuple(policy.shape[: len(B)]) != B or tuple(policy.shape[-2:]) != (S, A) or policy.dim() not in (
-        len(B) + 2, len(B) + 3
-    ):
-        raise ValueError(f"policy must be [*B, S, A] = {mdp.shape} or [*B, T, S, A]; got {tuple(policy.shape)}")
-    if timed and horizon is not None and policy.shape[-3] != horizon:
-        raise ValueError(f"policy has {policy.shape[-3]} time steps but horizon={horizon}; pass one of them")
-    live = _live(mdp, episodic)
-    if horizon is None and not timed:
-        if per_step:
-            raise ValueError("per_step needs a finite horizon")
-        return _mask(occupancy(mdp, policy), live, 1)
-    T = policy.shape[-3] if timed else int(horizon)
-    if T < 1:
-        raise ValueError(f"horizon must be >= 1; got {T}")
-    d = _mask(mdp.initial, live, 0)
-    steps = []
-    for t in range(T):
-        x = d.unsqueeze(-1) * (policy.select(len(B), t) if timed else policy)
-        steps.append(x)
-        if t + 1 < T:
-            d = _mask(mdp.expected_prev(x), live, 0)
-    per = torch.stack(steps, len(B))
-    if per_step:
-        return per
-    disc = mdp.gamma.reshape(*B, 1).pow(torch.arange(T, dtype=mdp.dtype, device=mdp.device))
-    return (per * disc.reshape(*B, T, 1, 1)).sum(len(B))

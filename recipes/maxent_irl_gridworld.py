@@ -120,15 +120,15 @@ def main(argv=None, prog: str = "maxent-irl-gridworld", defaults: dict | None = 
     from torchrl.record.loggers import CSVLogger
 
     from rlblocks.envs import gridworld
-    from rlblocks.imitation import empirical_visitation, expert_occupancy, maxent_irl
-    from rlblocks.planning import policy_evaluation
+    from rlblocks.imitation import empirical_visitation, maxent_irl
+    from rlblocks.planning import occupancy, policy_evaluation
     from rlblocks.planning.soft import soft_value_iteration
 
     f64 = torch.float64
     mdp = gridworld(CLIFF, slip=cfg.slip, gamma=cfg.gamma, dtype=f64)
     S, A = mdp.num_states, mdp.num_actions
     expert = soft_value_iteration(mdp, temperature=cfg.tau_expert, method="policy")["policy"]
-    rho_e = expert_occupancy(mdp, expert)
+    rho_e = occupancy(mdp, expert, episodic=True)
 
     def J(pi):  # expected discounted return from the start, under the TRUE reward
         return (mdp.initial * policy_evaluation(mdp, pi)["value"]).sum().item()
@@ -151,7 +151,7 @@ def main(argv=None, prog: str = "maxent-irl-gridworld", defaults: dict | None = 
         for key in ("loss", "feature_gap", "occupancy_gap"):
             logger.log_scalar(key, m[key][i].item(), step=i + 1)
     policy = fit["policy"]
-    rho = expert_occupancy(mdp, policy)
+    rho = occupancy(mdp, policy, episodic=True)
     summary = {
         "return_ratio": J(policy) / j_e,
         "occupancy_gap": (rho - rho_e).abs().max().item(),

@@ -12,12 +12,11 @@ from rlblocks.envs import TabularMDPEnv, gridworld
 from rlblocks.imitation.maxent_irl import (
     empirical_visitation,
     expert_feature_expectations,
-    expert_occupancy,
     maxent_irl,
     maxent_irl_objective,
 )
-from rlblocks.planning import TabularMDP, policy_evaluation
-from rlblocks.planning.soft import soft_value_iteration, state_action_visitation
+from rlblocks.planning import TabularMDP, occupancy, policy_evaluation
+from rlblocks.planning.soft import soft_value_iteration
 
 F64 = torch.float64
 CLIFF = [".......", ".......", ".......", "SXXXXXG"]  # start bottom-left, goal bottom-right, pits between
@@ -99,7 +98,7 @@ def test_sampled_visitation_converges_to_exact_occupancy():
     pi = _expert(mdp)
     td = _rollouts(mdp, pi, 2000, seed=0)
     rho = empirical_visitation(td, mdp.num_states, 4, gamma=0.9, discounted=True, first_episode_only=True)
-    assert (rho - expert_occupancy(mdp, pi)).abs().max() < 0.01
+    assert (rho - occupancy(mdp, pi, episodic=True)).abs().max() < 0.01
 
 
 # ------------------------------------------------------------------------------------------ the gradient
@@ -112,7 +111,7 @@ def test_gradient_is_autograd_and_finite_difference_of_the_log_likelihood(horizo
     g = torch.Generator().manual_seed(0)
     S, A, F = mdp.num_states, 4, 5
     phi = torch.randn(S, F, generator=g, dtype=F64) if state_only else torch.randn(S, A, F, generator=g, dtype=F64)
-    rho_e = expert_occupancy(mdp, _expert(mdp, horizon), horizon=horizon)
+    rho_e = occupancy(mdp, _expert(mdp, horizon), horizon=horizon, episodic=True)
     theta = torch.randn(F, generator=g, dtype=F64).requires_grad_(True)
 
     def objective(th):
@@ -139,13 +138,13 @@ def test_objective_is_the_expected_causal_log_likelihood(horizon):
     mdp = _cliff()
     expert = _expert(mdp, horizon)
     r = torch.randn(mdp.num_states, 4, generator=torch.Generator().manual_seed(1), dtype=F64)
-    out = maxent_irl_objective(mdp, r, expert_occupancy(mdp, expert, horizon=horizon), horizon=horizon,
+    out = maxent_irl_objective(mdp, r, occupancy(mdp, expert, horizon=horizon, episodic=True), horizon=horizon,
                                temperature=0.5)
     logp = out["policy"].log()
     if horizon is None:
-        expected = (expert_occupancy(mdp, expert) * logp).sum()
+        expected = (occupancy(mdp, expert, episodic=True) * logp).sum()
     else:
-        per_step = state_action_visitation(mdp, expert, per_step=True)
+        per_step = occupancy(mdp, expert, per_step=True, episodic=True)
         disc = 0.9 ** torch.arange(horizon, dtype=F64)
         expected = (per_step * logp * disc.reshape(-1, 1, 1)).sum()
     assert out["log_likelihood"].item() == pytest.approx(expected.item(), abs=1e-9)
@@ -158,11 +157,11 @@ def test_objective_is_the_expected_causal_log_likelihood(horizon):
 def test_cliff_world_from_exact_occupancy_discounted():
     mdp = _cliff()
     expert = _expert(mdp)
-    res = maxent_irl(mdp, _onehot_sa(mdp), expert_occupancy(mdp, expert), iterations=300, tol=1e-4)
+    res = maxent_irl(mdp, _onehot_sa(mdp), occupancy(mdp, expert, episodic=True), iterations=300, tol=1e-4)
     m = res["metrics"]
     assert m["loss"][-1] < m["loss"][0] and len(m) < 300  # stopped on the feature-gap tolerance
     ratio = _discounted_return(mdp, res["policy"]) / _discounted_return(mdp, expert)
-    gap = (res["visitation"] - expert_occupancy(mdp, expert)).abs().max().item()
+    gap = (res["visitation"] - occupancy(mdp, expert, episodic=True)).abs().max().item()
     assert ratio >= 0.99 and gap <= 0.02
     assert gap == pytest.approx(m["occupancy_gap"][-1].item(), abs=1e-3)
 
@@ -170,10 +169,10 @@ def test_cliff_world_from_exact_occupancy_discounted():
 def test_cliff_world_from_exact_occupancy_finite_horizon():
     T, mdp = 15, gridworld(CLIFF, slip=0.1, gamma=1.0, dtype=F64)
     expert = _expert(mdp, T)
-    n_e = expert_occupancy(mdp, expert, horizon=T)
+    n_e = occupancy(mdp, expert, horizon=T, episodic=True)
     res = maxent_irl(mdp, _onehot_sa(mdp), n_e, horizon=T, iterations=300, tol=1e-3)
     assert res["policy"].shape == (T, mdp.num_states, 4)
-    n = state_action_visitation(mdp, res["policy"])
+    n = occupancy(mdp, res["policy"], episodic=True)
     ratio = (n * mdp.R).sum() / (n_e * mdp.R).sum()
     assert ratio >= 0.99 and (n - n_e).abs().max() / T <= 0.02
 
@@ -188,7 +187,7 @@ def test_cliff_world_from_sampled_demonstrations_via_replay_buffer():
     rb.extend(td.reshape(-1))
     res = maxent_irl(mdp, _onehot_sa(mdp), rb, iterations=200, demo_kwargs={"mask_key": "mask"})
     ratio = _discounted_return(mdp, res["policy"]) / _discounted_return(mdp, expert)
-    gap = (res["visitation"] - expert_occupancy(mdp, expert)).abs().max().item()
+    gap = (res["visitation"] - occupancy(mdp, expert, episodic=True)).abs().max().item()
     assert ratio >= 0.99 and gap <= 0.02
 
 
@@ -197,7 +196,7 @@ def test_neural_reward_matches_the_expert():
     expert = _expert(mdp)
     torch.manual_seed(0)
     net = torch.nn.Sequential(torch.nn.Linear(mdp.num_states * 4, 32), torch.nn.Tanh(), torch.nn.Linear(32, 1))
-    res = maxent_irl(mdp, _onehot_sa(mdp), expert_occupancy(mdp, expert), reward_model=net, iterations=300)
+    res = maxent_irl(mdp, _onehot_sa(mdp), occupancy(mdp, expert, episodic=True), reward_model=net, iterations=300)
     m = res["metrics"]
     assert "theta" not in res.keys() and m["loss"][-1] < m["loss"][0] and len(m) < 300
     ratio = _discounted_return(mdp, res["policy"]) / _discounted_return(mdp, expert)
@@ -207,7 +206,8 @@ def test_neural_reward_matches_the_expert():
 def test_plain_gradient_ascent_also_converges():
     mdp = gridworld(["S..", ".XG"], slip=0.1, gamma=0.8, dtype=F64)
     expert = _expert(mdp)
-    res = maxent_irl(mdp, _onehot_sa(mdp), expert_occupancy(mdp, expert), optimizer="sgd", iterations=400, tol=1e-3)
+    res = maxent_irl(mdp, _onehot_sa(mdp), occupancy(mdp, expert, episodic=True), optimizer="sgd", iterations=400,
+                     tol=1e-3)
     assert res["metrics"]["occupancy_gap"][-1] <= 0.01
     assert torch.all(res["metrics"]["loss"][1:] <= res["metrics"]["loss"][:-1] + 1e-9)  # monotone on a concave L
 

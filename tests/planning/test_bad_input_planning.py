@@ -13,7 +13,7 @@ import torch
 from rlblocks.planning.dynamic_programming import value_iteration
 from rlblocks.planning.ilqr import ilqr
 from rlblocks.planning.lqr import lqr
-from rlblocks.planning.tabular import TabularMDP
+from rlblocks.planning.tabular_mdp import TabularMDP
 
 F64 = dict(dtype=torch.float64)
 NAN = float("nan")

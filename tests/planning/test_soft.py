@@ -7,7 +7,7 @@ import torch
 
 from rlblocks.envs import gridworld, random_mdp
 from rlblocks.planning import TabularMDP, occupancy, policy_evaluation, value_iteration
-from rlblocks.planning.soft import soft_bellman_optimality, soft_value_iteration, state_action_visitation
+from rlblocks.planning.soft import soft_bellman_optimality, soft_value_iteration
 
 F64 = torch.float64
 CLIFF = [".......", ".......", ".......", "SXXXXXG"]
@@ -145,8 +145,8 @@ def test_finite_horizon_counts_sum_to_horizon_and_match_monte_carlo(episodic):
     T = 12
     mdp = gridworld(CLIFF, slip=0.2, gamma=1.0, dtype=F64)
     out = soft_value_iteration(mdp, temperature=0.3, horizon=T, episodic=episodic)
-    counts = state_action_visitation(mdp, out["policy"], episodic=episodic)
-    per_step = state_action_visitation(mdp, out["policy"], episodic=episodic, per_step=True)
+    counts = occupancy(mdp, out["policy"], episodic=episodic)
+    per_step = occupancy(mdp, out["policy"], episodic=episodic, per_step=True)
     torch.testing.assert_close(per_step.sum(0), counts)
     mc = _monte_carlo_counts(mdp, out["policy"], T, 20_000, seed=0, episodic=episodic)
     if not episodic:
@@ -162,7 +162,7 @@ def test_finite_horizon_counts_sum_to_horizon_and_match_monte_carlo(episodic):
 def test_discounted_counts_match_monte_carlo_with_gamma():
     T, mdp = 8, random_mdp(6, 2, gamma=0.7, seed=3, dtype=F64)
     out = soft_value_iteration(mdp, temperature=0.5, horizon=T)
-    counts = state_action_visitation(mdp, out["policy"])
+    counts = occupancy(mdp, out["policy"], episodic=True)
     assert counts.sum().item() == pytest.approx((1 - 0.7**T) / 0.3, abs=1e-10)
     mc = _monte_carlo_counts(mdp, out["policy"], T, 20_000, seed=1)
     assert ((mc.mean(0) - counts).abs() <= 5 * mc.std(0) / math.sqrt(20_000) + 1e-3).all()
@@ -171,12 +171,12 @@ def test_discounted_counts_match_monte_carlo_with_gamma():
 def test_discounted_visitation_is_occupancy_and_long_horizon_limit():
     mdp = gridworld(CLIFF, slip=0.1, gamma=0.9, dtype=F64)
     pi = soft_value_iteration(mdp, temperature=0.1, method="policy")["policy"]
-    d = state_action_visitation(mdp, pi)
+    d = occupancy(mdp, pi, episodic=True)
     live = (~mdp.terminal).double().unsqueeze(-1)
     torch.testing.assert_close(d, occupancy(mdp, pi) * live)
-    torch.testing.assert_close(state_action_visitation(mdp, pi, episodic=False), occupancy(mdp, pi))
+    torch.testing.assert_close(occupancy(mdp, pi, episodic=False), occupancy(mdp, pi))
     # a stationary policy over a long horizon: (1 - gamma) * counts -> d
-    long = state_action_visitation(mdp, pi, horizon=400)
+    long = occupancy(mdp, pi, horizon=400, episodic=True)
     torch.testing.assert_close((1 - 0.9) * long, d, atol=1e-12, rtol=0)
 
 
@@ -189,7 +189,7 @@ def test_gradient_of_soft_value_is_visitation(horizon):
     v0 = out["value"] if horizon is None else out["value"][0]
     c = 0.1 if horizon is None else 1.0
     (grad,) = torch.autograd.grad(c * (mdp.initial * v0).sum(), r)
-    torch.testing.assert_close(grad, state_action_visitation(mdp, out["policy"].detach()), atol=1e-9, rtol=0)
+    torch.testing.assert_close(grad, occupancy(mdp, out["policy"].detach(), episodic=True), atol=1e-9, rtol=0)
 
 
 # ------------------------------------------------------------------------------------------ errors
@@ -208,10 +208,10 @@ def test_errors_name_the_fix():
     with pytest.raises(ValueError, match="reward must broadcast"):
         soft_value_iteration(mdp, reward=torch.zeros(3, dtype=F64))
     with pytest.raises(ValueError, match="policy must be"):
-        state_action_visitation(mdp, torch.ones(mdp.num_states, 3, dtype=F64) / 3)
+        occupancy(mdp, torch.ones(mdp.num_states, 3, dtype=F64) / 3, episodic=True)
     pi_t = torch.ones(5, mdp.num_states, 4, dtype=F64) / 4
     with pytest.raises(ValueError, match="time steps but horizon"):
-        state_action_visitation(mdp, pi_t, horizon=4)
+        occupancy(mdp, pi_t, horizon=4, episodic=True)
     with pytest.warns(RuntimeWarning, match="max_iters"):
         soft_value_iteration(mdp, max_iters=3)
 
@@ -225,6 +225,6 @@ def test_runs_on_cuda_and_agrees_with_cpu(sparse):
                                                                                          temperature=0.3, **kw)
         assert gpu["value"].device.type == "cuda"
         torch.testing.assert_close(gpu["value"].cpu(), cpu["value"], atol=1e-7, rtol=0)
-        d_cpu = state_action_visitation(mdp, cpu["policy"])
-        torch.testing.assert_close(state_action_visitation(mdp.to("cuda"), gpu["policy"]).cpu(), d_cpu, atol=1e-7,
+        d_cpu = occupancy(mdp, cpu["policy"], episodic=True)
+        torch.testing.assert_close(occupancy(mdp.to("cuda"), gpu["policy"], episodic=True).cpu(), d_cpu, atol=1e-7,
                                    rtol=0)

@@ -8,7 +8,7 @@ import torch
 
 from rlblocks.envs.tabular_mdps import random_mdp, river_swim
 from rlblocks.planning import TabularMDP, value_iteration
-from rlblocks.planning.model_based import (
+from rlblocks.planning.generative_model import (
     empirical_mdp,
     generative_model_curve,
     loglog_slope,

@@ -1,10 +1,11 @@
-"""Matrix-free batched BiCGSTAB against a dense direct solve."""
+"""Batched linear algebra: the matrix shorthands by hand, matrix-free batched BiCGSTAB against a dense direct solve."""
 
 import pytest
 import torch
 
 from rlblocks.envs import random_mdp
 from rlblocks.planning import TabularMDP, bicgstab
+from rlblocks.planning.linalg import mT, mv, sym
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -63,3 +64,14 @@ def test_bicgstab_float32():
     x, _, rel = bicgstab(lambda v: M @ v, b)
     assert x.dtype == torch.float32 and rel <= 1e-6
     torch.testing.assert_close(x, torch.linalg.solve(M, b), atol=1e-5, rtol=1e-5)
+
+
+def test_matrix_shorthands_by_hand_and_over_a_batch():
+    M = torch.tensor([[1.0, 2.0], [3.0, 4.0]], dtype=F64)
+    assert mT(M).tolist() == [[1.0, 3.0], [2.0, 4.0]]
+    assert mv(M, torch.tensor([1.0, -1.0], dtype=F64)).tolist() == [-1.0, -1.0]
+    assert sym(M).tolist() == [[1.0, 2.5], [2.5, 4.0]]
+    batch = torch.stack([M, 2 * M, -M])  # [3, 2, 2]: each matrix on its own
+    v = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]], dtype=F64)
+    assert mv(batch, v).tolist() == [[1.0, 3.0], [4.0, 8.0], [-3.0, -7.0]]
+    assert mT(batch)[1].tolist() == [[2.0, 6.0], [4.0, 8.0]] and sym(batch)[2].tolist() == [[-1.0, -2.5], [-2.5, -4.0]]

@@ -1,9 +1,14 @@
-"""Matrix-free BiCGSTAB for the batched linear systems of policy evaluation on sparse MDPs.
+"""Batched linear algebra for the planners: matrix shorthands and a matrix-free BiCGSTAB.
 
-Solves ``M x = b`` for every batch element at once, where ``M`` is only available as a function
-``x -> M x`` on ``[*B, S]`` tensors (van der Vorst 1992, "Bi-CGSTAB: a fast and smoothly converging variant
-of Bi-CG for the solution of nonsymmetric linear systems", SIAM J. Sci. Stat. Comput. 13(2)).
-For ``M = I - gamma P^pi`` the spectrum lies in the disc of radius gamma around 1, so it converges fast.
+Every function acts on the last one or two dims and broadcasts (or batches) over the rest.
+
+* :func:`mT`, :func:`mv`, :func:`sym`: transpose, matrix-vector product and symmetric part, the shorthands of the
+  Riccati recursions in :mod:`~rlblocks.planning.lqr` and :mod:`~rlblocks.planning.ilqr`.
+* :func:`bicgstab` solves ``M x = b`` for every batch element at once, where ``M`` is only available as a function
+  ``x -> M x`` on ``[*B, S]`` tensors (van der Vorst 1992, "Bi-CGSTAB: a fast and smoothly converging variant
+  of Bi-CG for the solution of nonsymmetric linear systems", SIAM J. Sci. Stat. Comput. 13(2)): the policy
+  evaluation and occupancy systems ``I - gamma P^pi`` of sparse MDPs, whose spectrum lies in the disc of radius
+  gamma around 1, so it converges fast.
 """
 
 from __future__ import annotations
@@ -13,7 +18,22 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-__all__ = ["bicgstab"]
+__all__ = ["bicgstab", "mT", "mv", "sym"]
+
+
+def mT(M: Tensor) -> Tensor:
+    """The transpose of the matrices ``M [..., n, m] -> [..., m, n]``."""
+    return M.transpose(-1, -2)
+
+
+def mv(M: Tensor, v: Tensor) -> Tensor:
+    """The matrix-vector products ``M [..., n, m] @ v [..., m] -> [..., n]``."""
+    return (M @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def sym(M: Tensor) -> Tensor:
+    """The symmetric part ``(M + M^T) / 2`` of square matrices ``M [..., n, n]``."""
+    return 0.5 * (M + M.transpose(-1, -2))
 
 
 def _dot(x: Tensor, y: Tensor) -> Tensor:

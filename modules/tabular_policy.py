@@ -18,7 +18,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
-from ..envs.tabular import cdf_table, sample_from_table
+from ..envs.tabular_mdp_env import cdf_table, sample_from_table
 
 __all__ = ["TabularPolicy"]
 

@@ -25,7 +25,7 @@ from torch import Tensor
 from torchrl.data import Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
-from ..planning.tabular import TabularMDP
+from ..planning.tabular_mdp import TabularMDP
 
 __all__ = ["TabularMDPEnv", "cdf_table", "sample_from_table"]
 

@@ -38,7 +38,7 @@ from torch import Tensor
 
 from .dynamic_programming import value_iteration
 from .evaluation import policy_evaluation, q_values
-from .tabular import TabularMDP
+from .tabular_mdp import TabularMDP
 
 __all__ = [
     "sample_transitions",
