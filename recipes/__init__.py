@@ -22,7 +22,8 @@ RECIPES: dict[str, tuple[str, str, dict]] = {
         {"env": "CartPole-v1", "loss": "reinforce", "gamma": 0.99, "lr": 3e-3, "frames_per_batch": 2000,
          "total_frames": 100_000},
     ),
-    "ppo-pendulum": (_PG, "PPO (clip) on Pendulum-v1; --loss torchrl-ppo runs TorchRL's ClipPPOLoss instead.",
+    "ppo-pendulum": (_PG, "PPO (clip) on Pendulum-v1 (the first run: ~2 min on 2 cores); --loss torchrl-ppo runs "
+                     "TorchRL's ClipPPOLoss instead; --backend process|ray --workers N scales collection out.",
                      {"loss": "ppo"}),
     "trpo-pendulum": (_PG, "TRPO (CG natural gradient + KL line search) on Pendulum-v1.", _TRPO),
     "npg-pendulum": (_PG, "Natural policy gradient (normalised step) on Pendulum-v1.", {**_TRPO, "loss": "npg"}),

@@ -17,7 +17,13 @@ from typing import TypeVar, get_type_hints
 
 C = TypeVar("C")
 
-__all__ = ["FlagError", "flag", "parse_config", "in_range", "describe_range", "valid_device", "registered_env"]
+__all__ = ["FlagError", "flag", "parse_config", "in_range", "describe_range", "valid_device", "registered_env",
+           "valid_backend", "check_workers", "BACKEND_HELP", "WORKERS_HELP"]
+
+#: ``--help`` of the ``--backend`` / ``--workers`` flags of the recipes that collect.
+BACKEND_HELP = ("where the collector runs: direct (this process), process (--workers processes of this machine) or "
+                "ray (--workers Ray actors, local or on the cluster of RAY_ADDRESS; pip install 'rlblocks[ray]')")
+WORKERS_HELP = "collector workers (--backend process or ray; 1 for direct)"
 
 _INTERVAL = re.compile(r"^\s*([\[(])\s*(-?inf|[-+0-9.e]+)\s*,\s*(-?inf|[-+0-9.e]+)\s*([\])])\s*$")
 
@@ -99,6 +105,21 @@ def registered_env(env_id: str) -> str:
     except gym.error.Error as err:
         raise ValueError(f"{env_id!r} is not a registered Gymnasium id ({err})") from None
     return env_id
+
+
+def valid_backend(text: str) -> str:
+    """A collector backend of :data:`rlblocks.collectors.build.BACKENDS` that is installed; ValueError naming the fix
+    (``ray`` without Ray: ``pip install 'rlblocks[ray]'``)."""
+    from rlblocks.collectors.build import check_backend
+
+    return check_backend(text)
+
+
+def check_workers(backend: str, workers: int) -> None:
+    """Stop (``SystemExit``, one line) when ``--workers`` does not fit ``--backend`` (several on ``direct``)."""
+    if backend == "direct" and workers > 1:
+        raise SystemExit(f"--workers {workers} with --backend direct (one collector in this process): pass --backend "
+                         "process (processes of this machine) or --backend ray, or --workers 1")
 
 
 def _flag_type(base: Callable, field: dataclasses.Field) -> Callable:

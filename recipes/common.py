@@ -1,26 +1,26 @@
-"""The parts every training recipe shares: seeding, one place that builds the collector, the run folder
-(``--resume`` / ``--overwrite``), checkpoints, CSV logs cut back to a checkpoint, demonstration folders, and the
-learning-curve PNG. Library parts only; no trainer class."""
+"""The parts every training recipe shares: seeding, the run folder (``--resume`` / ``--overwrite``), checkpoints,
+CSV logs cut back to a checkpoint, the per-run ``metrics.csv``, demonstration folders, and the learning-curve PNG.
+Collectors are built by :func:`rlblocks.collectors.build.make_collector`. Library parts only; no trainer class."""
 
 from __future__ import annotations
 
-import contextlib
+import csv
 import dataclasses
 import json
 import math
 import os
 import random
 import shutil
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 
 __all__ = [
-    "seed_everything", "make_collector", "reseed_collector", "keep_rng_state", "save_checkpoint", "load_checkpoint",
-    "plot_learning_curve", "RUN_MARKER", "RunDir", "run_config", "recipe_name", "default_out_dir", "demo_folder",
-    "check_demos", "find_dataset", "orthogonal_init_", "collection_policy", "make_adam",
+    "seed_everything", "save_checkpoint", "load_checkpoint", "plot_learning_curve", "RUN_MARKER", "RunDir",
+    "run_config", "recipe_name", "default_out_dir", "demo_folder", "check_demos", "find_dataset", "orthogonal_init_",
+    "collection_policy", "make_adam", "MetricsCSV",
 ]
 
 #: The file that makes a folder an rlblocks run folder: the recipe, the settings that shape the run, what it writes.
@@ -36,57 +36,6 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def make_collector(
-    make_env: Callable[[], object],
-    policy: torch.nn.Module,
-    *,
-    frames_per_batch: int,
-    total_frames: int,
-    workers: int = 1,
-    device: str | torch.device = "cpu",
-    seed: int | None = None,
-    **collector_kwargs,
-):
-    """The one place a recipe builds its collector: ``torchrl.collectors.Collector`` in this process when
-    ``workers <= 1``, ``MultiSyncCollector`` over ``workers`` processes otherwise (each worker's env is built
-    by ``make_env``; batches are the same size either way). ``collector_kwargs`` (e.g. ``reset_at_each_iter``)
-    go to either. For several machines swap in TorchRL's distributed collectors here."""
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1; got {workers}")
-    with keep_rng_state():  # building and seeding draws nothing from the global generators (exact --resume)
-        return _build_collector(make_env, policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
-                                workers=workers, device=device, seed=seed, **collector_kwargs)
-
-
-def _build_collector(make_env, policy, *, frames_per_batch, total_frames, workers, device, seed, **collector_kwargs):
-    from torchrl.collectors import Collector, MultiSyncCollector
-
-    common = dict(frames_per_batch=frames_per_batch, total_frames=total_frames, device=device, **collector_kwargs)
-    if workers == 1:
-        collector = Collector(make_env(), policy, **common)
-    else:
-        if frames_per_batch % workers:
-            raise ValueError(f"frames_per_batch={frames_per_batch} must be divisible by workers={workers}")
-        if isinstance(policy, torch.nn.Module) and "weight_sync_schemes" not in common:
-            from torchrl.weight_update import SharedMemWeightSyncScheme
-
-            # atomic: a worker sees new weights only at update_policy_weights_(), never a half-written mix
-            common["weight_sync_schemes"] = {"policy": SharedMemWeightSyncScheme(atomic=True)}
-        collector = MultiSyncCollector([make_env] * workers, policy, **common)
-    if seed is not None:
-        collector.set_seed(seed)
-        collector.reset()  # the env was reset before seeding: start the first batch from a seeded reset
-    return collector
-
-
-def reseed_collector(collector, seed: int) -> None:
-    """Seed the collector's envs with ``seed`` and reset them (the next batch starts new episodes), drawing nothing
-    from the global generators: what :func:`make_collector` with ``seed`` does to a fresh collector."""
-    with keep_rng_state():
-        collector.set_seed(seed)
-        collector.reset()
-
-
 def _rng_state() -> dict:
     return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
 
@@ -95,16 +44,6 @@ def _set_rng_state(state: Mapping) -> None:
     random.setstate(state["python"])
     np.random.set_state(state["numpy"])
     torch.set_rng_state(state["torch"])
-
-
-@contextlib.contextmanager
-def keep_rng_state() -> Iterator[None]:
-    """Restore Python's, NumPy's and torch's (CPU) global generator states on exit."""
-    state = _rng_state()
-    try:
-        yield
-    finally:
-        _set_rng_state(state)
 
 
 def save_checkpoint(
@@ -244,6 +183,52 @@ def _write_json(path: Path, data: Mapping) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
     os.replace(tmp, path)
+
+
+class MetricsCSV:
+    """One CSV file of a run's metrics with a header: ``step`` (default ``frames``) then each metric, a row per
+    :meth:`log` call.
+
+    A metric first seen in a later row adds a column (the file is rewritten, through a temporary file renamed into
+    place; earlier rows get an empty cell there, as does a row without a metric). An existing file (``--resume``,
+    after :meth:`RunDir.truncate_csv`) is continued with its columns. Put it in a log folder of the run so that
+    ``csv_rows`` / ``truncate_csv`` cut it back with the other logs."""
+
+    def __init__(self, path: str | Path, step: str = "frames") -> None:
+        self.path = Path(path)
+        self.columns: list[str] = [step]
+        if self.path.is_file() and self.path.stat().st_size:
+            with self.path.open(newline="") as f:
+                self.columns = next(csv.reader(f))
+            if self.columns[:1] != [step]:
+                raise SystemExit(f"{self.path} is not a metrics file of this run (its header {self.columns[:3]} does "
+                                 f"not start with {step}): pass another --out-dir")
+
+    def log(self, step: int, metrics: Mapping[str, float]) -> None:
+        """Append the row ``step, metrics...``."""
+        if self.columns[0] in metrics:
+            raise ValueError(f"metrics must not hold {self.columns[0]!r}: it is the first column")
+        new = [k for k in metrics if k not in self.columns]
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if new or not self.path.is_file():
+            rows = []
+            if self.path.is_file():
+                with self.path.open(newline="") as f:
+                    rows = list(csv.reader(f))[1:]
+            self.columns += new
+            tmp = self.path.with_name(self.path.name + ".tmp")
+            with tmp.open("w", newline="") as f:
+                writer = csv.writer(f)
+                writer.writerow(self.columns)
+                writer.writerows(row + [""] * (len(self.columns) - len(row)) for row in rows)
+            os.replace(tmp, self.path)
+        row = [int(step)] + [_cell(metrics.get(k)) for k in self.columns[1:]]
+        with self.path.open("a", newline="") as f:
+            csv.writer(f).writerow(row)
+
+
+def _cell(value) -> str:
+    return "" if value is None else repr(float(value))
 
 
 class RunDir:

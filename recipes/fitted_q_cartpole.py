@@ -1,13 +1,13 @@
 """Fitted Q-learning (target network, replay, epsilon-greedy) on CartPole-v1; --loss torchrl-dqn runs DQNLoss instead.
 
-The loop of Mnih et al. (2015) from TorchRL parts and ours: ``torchrl.collectors.Collector`` (``MultiSyncCollector``
-with ``--workers N``) drives a ``QValueActor`` followed by ``EGreedyModule`` (epsilon annealed linearly from
-``--eps-start`` to ``--eps-end`` over ``--eps-frames``), transitions go to a ``ReplayBuffer`` over a
+The loop of Mnih et al. (2015) from TorchRL parts and ours: ``rlblocks.collectors.make_collector`` (``--backend
+direct | process | ray``, ``--workers N``) drives a ``QValueActor`` followed by ``EGreedyModule`` (epsilon annealed
+linearly from ``--eps-start`` to ``--eps-end`` over ``--eps-frames``), transitions go to a ``ReplayBuffer`` over a
 ``LazyTensorStorage``, and after ``--learning-starts`` frames every collected batch is followed by
 ``--updates-per-batch`` Adam steps on :class:`rlblocks.losses.FittedQLoss` (or TorchRL's ``DQNLoss``, same settings:
 ``loss_function``, a target network, no double Q), each followed by a target update (``HardUpdate`` every
-``--target-update`` steps, or ``SoftUpdate`` with ``--tau`` > 0). CSV log, checkpoints (``--resume``, the replay buffer
-included), a learning-curve PNG.
+``--target-update`` steps, or ``SoftUpdate`` with ``--tau`` > 0). CSV logs (and a ``metrics.csv``, a row per batch),
+checkpoints (``--resume``, the replay buffer included), a learning-curve PNG.
 
     rlblocks run fitted-q-cartpole --total-frames 100000 --seed 0
 """
@@ -22,14 +22,23 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from rlblocks.recipes._config import flag, parse_config, registered_env, valid_device
+from rlblocks.collectors.build import make_collector, reseed_collector
+from rlblocks.recipes._config import (
+    BACKEND_HELP,
+    WORKERS_HELP,
+    check_workers,
+    flag,
+    parse_config,
+    registered_env,
+    valid_backend,
+    valid_device,
+)
 from rlblocks.recipes.common import (
+    MetricsCSV,
     RunDir,
     load_checkpoint,
-    make_collector,
     plot_learning_curve,
     recipe_name,
-    reseed_collector,
     save_checkpoint,
     seed_everything,
 )
@@ -57,7 +66,8 @@ class Config:
     eps_frames: int = flag(25_000, "frames over which epsilon anneals linearly", range="[0, inf)")
     hidden: int = flag(128, "width of the two hidden layers", range="[1, inf)")
     max_grad_norm: float = flag(10.0, "gradient clipping of Adam steps", range="(0, inf)")
-    workers: int = flag(1, "collector processes (MultiSyncCollector when > 1)", range="[1, inf)")
+    backend: str = flag("direct", BACKEND_HELP, check=valid_backend, shapes_run=False)
+    workers: int = flag(1, WORKERS_HELP, range="[1, inf)")
     seed: int = flag(0, "random seed", range="[0, inf)")
     device: str = flag("cpu", "torch device", check=valid_device, shapes_run=False)
     eval_episodes: int = flag(5, "greedy episodes at the end", range="[0, inf)", shapes_run=False)
@@ -134,6 +144,9 @@ def main(argv=None, prog: str = "fitted-q-cartpole", defaults: dict | None = Non
         raise SystemExit(f"--loss must be one of {LOSSES}; got {cfg.loss!r}")
     if cfg.updates_per_batch < 1 or cfg.target_update < 1:
         raise SystemExit("--updates-per-batch and --target-update must be >= 1")
+    check_workers(cfg.backend, cfg.workers)
+    if cfg.frames_per_batch % cfg.workers:
+        raise SystemExit(f"--frames-per-batch ({cfg.frames_per_batch}) must be a multiple of --workers ({cfg.workers})")
     seed_everything(cfg.seed)
     from torchrl.data import LazyTensorStorage, ReplayBuffer
     from torchrl.record.loggers import CSVLogger
@@ -177,13 +190,14 @@ def main(argv=None, prog: str = "fitted-q-cartpole", defaults: dict | None = Non
     remaining = max(cfg.total_frames - frames, 0)
     remaining -= remaining % cfg.frames_per_batch
     logger = CSVLogger(exp_name=cfg.loss, log_dir=str(out))
+    table = MetricsCSV(out / cfg.loss / "metrics.csv")  # one row per logged batch
     start = time.perf_counter()
     if remaining > 0:
         collector = make_collector(
             lambda: make_env(cfg.env, cfg.device), policy, frames_per_batch=cfg.frames_per_batch,
-            total_frames=remaining, workers=cfg.workers, device=cfg.device, seed=cfg.seed + frames,
+            total_frames=remaining, backend=cfg.backend, workers=cfg.workers, device=cfg.device,
+            seed=cfg.seed + frames,
         )
-        collector.reset()  # the first observation comes from the seeded env (set_seed does not re-reset)
         bar = tqdm(total=cfg.total_frames, initial=frames, desc=f"{prog} [{cfg.loss}]", unit="frames")
         for batch in collector:
             batch = batch.reshape(-1)
@@ -192,12 +206,15 @@ def main(argv=None, prog: str = "fitted-q-cartpole", defaults: dict | None = Non
             greedy.step(batch.numel())
             metrics = update(cfg, loss, updater, optim, rb) if frames >= cfg.learning_starts else {}
             done = batch["next", "done"].squeeze(-1)
+            row = {"epsilon": float(greedy.eps), **metrics}
             if done.any():
                 ret = batch["next", "episode_reward"][done].mean().item()
                 curve[0].append(frames)
                 curve[1].append(ret)
+                row["train_return"] = ret
                 logger.log_scalar("train_return", ret, step=frames)
                 bar.set_postfix(ret=f"{ret:.1f}", eps=f"{float(greedy.eps):.2f}")
+            table.log(frames, row)
             if metrics and (frames // cfg.frames_per_batch - 1) % cfg.log_every == 0:
                 for key, value in {**metrics, "epsilon": float(greedy.eps)}.items():
                     logger.log_scalar(key, value, step=frames)
@@ -218,6 +235,9 @@ def main(argv=None, prog: str = "fitted-q-cartpole", defaults: dict | None = Non
         plot_learning_curve({cfg.loss: curve}, out / "learning_curve.png", title=f"{cfg.env}: {cfg.loss}")
     print(f"{prog}: {frames} frames in {seconds:.1f} s, last train return {summary['train_return']:.1f}"
           + (f", eval return {summary['eval_return']:.1f}" if "eval_return" in summary else ""))
+    png = out / "learning_curve.png"
+    print(f"{prog}: metrics {table.path}, learning curve {png if png.is_file() else '(none: no episode ended)'},"
+          f" checkpoint {run.checkpoint}")
     return summary
 
 

@@ -1,17 +1,18 @@
 """maxent-irl-pointmaze: continuous MaxEnt IRL from LeRobot demonstrations on PointMaze (U-maze, fixed goal).
 
 The scripted expert (``pointmaze_expert``: shortest-path waypoints + PD, Gaussian action noise) is recorded as a
-LeRobot v3.0 dataset (or an existing one is given with ``--dataset``) and read back with ``load_lerobot``. The
-task is ``PointMaze_UMaze-v3`` with the start and goal cells fixed (``--start`` / ``--goal``, row,col of the 5x5
-map), ``continuing_task=True`` (the ball may stay at the goal; the env pays 1 per step within 0.45 of it) and
+LeRobot v3.0 dataset (or an existing one is given with ``--dataset``) and read back with ``load_lerobot``. The task
+is ``PointMaze_UMaze-v3`` with the start and goal cells fixed (``--start`` / ``--goal``, row,col of the 5x5 map),
+``continuing_task=True`` (the ball may stay at the goal; the env pays 1 per step within 0.45 of it) and
 ``--max-steps`` steps per episode. Continuous MaxEnt IRL (``maxent_irl_continuous``; Ziebart et al. 2008, Finn et
 al. 2016) fits a linear reward on normalised RBF features of the ball's (x, y); the inner loop is PPO
-(``rlblocks.losses.PPOLoss``) on the learned reward, which a ``LearnedReward`` transform writes into the
-collector's env (the env's own reward kept as ``true_reward``, never trained on). The actor is warm-started by BC
-on the same demonstrations (``--bc-steps``, 0 to start from scratch), the reward takes plain gradient steps
-``theta += lr (mu_E - mu_pi)`` (``--reward-rule gradient``; optional L2 / norm ball) and the iterate with the
-smallest feature gap is returned (``--keep-best``; a data-only criterion). Reports the feature-expectation gap over
-iterations and the success rate (at the goal at the episode's end) and true return of the BC start, the IRL
+(``rlblocks.losses.PPOLoss``) on the learned reward, which a ``LearnedReward`` transform writes into the collector's
+env (the env's own reward kept as ``true_reward``, never trained on; with ``--backend process`` or ``ray`` it labels
+each batch in this process instead, as the batch arrives: the same values up to float rounding). The actor is
+warm-started by BC on the same demonstrations (``--bc-steps``, 0 to start from scratch), the reward takes plain
+gradient steps ``theta += lr (mu_E - mu_pi)`` (``--reward-rule gradient``; optional L2 / norm ball) and the iterate
+with the smallest feature gap is returned (``--keep-best``; a data-only criterion). Reports the feature-expectation
+gap over iterations and the success rate (at the goal at the episode's end) and true return of the BC start, the IRL
 policy and the expert; CSV log, a PNG of the learned reward over the maze next to the true goal, and the curves.
 
     rlblocks run maxent-irl-pointmaze --seed 1 --eval-episodes 20
@@ -27,12 +28,13 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from rlblocks.recipes._config import flag, parse_config
+from rlblocks.collectors.build import make_collector
+from rlblocks.recipes._config import BACKEND_HELP, WORKERS_HELP, check_workers, flag, parse_config, valid_backend
 from rlblocks.recipes.common import (
+    MetricsCSV,
     RunDir,
     find_dataset,
     load_checkpoint,
-    make_collector,
     recipe_name,
     save_checkpoint,
     seed_everything,
@@ -70,6 +72,8 @@ class Config:
     hidden: int = flag(64, "width of the actor's and critic's two hidden layers", range="[1, inf)")
     eval_episodes: int = flag(20, "deterministic evaluation episodes (IRL policy, expert)", range="[0, inf)",
         shapes_run=False)
+    backend: str = flag("direct", BACKEND_HELP, check=valid_backend, shapes_run=False)
+    workers: int = flag(1, WORKERS_HELP + "; --episodes-per-batch a multiple of it", range="[1, inf)")
     seed: int = flag(0, "random seed", range="[0, inf)")
     out_dir: str = flag("outputs/maxent-irl-pointmaze", "CSV log, checkpoint, PNG, recorded demos")
     resume: bool = flag(False, "continue the run in --out-dir after its BC warm start or its IRL loop (same settings)")
@@ -193,6 +197,10 @@ def plot(reward, cfg: Config, metrics, path: Path, title: str) -> Path:
 def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = None) -> dict:
     cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
     maze_map(cfg.start, cfg.goal)  # a bad cell stops here, before anything is written
+    check_workers(cfg.backend, cfg.workers)
+    if cfg.episodes_per_batch % cfg.workers:
+        raise SystemExit(f"--episodes-per-batch {cfg.episodes_per_batch} must be a multiple of --workers "
+                         f"{cfg.workers}: each worker collects whole episodes")
     out = Path(cfg.out_dir)
     logs = ["maxent-irl-pointmaze"]
     run = RunDir(out, recipe=recipe_name(prog), cfg=cfg,
@@ -252,15 +260,24 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
     loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=0.95)
     update = ppo_update(loss, torch.optim.Adam(loss.parameters(), lr=cfg.lr), epochs=cfg.epochs,
                         minibatch_size=cfg.minibatch_size)
-    collector = make_collector(lambda: env, actor, frames_per_batch=cfg.episodes_per_batch * cfg.max_steps,
-                               total_frames=-1, seed=cfg.seed,
+    if cfg.backend == "direct":  # the learned reward in the env, read at every step
+        make, relabel = (lambda: env), None
+    else:  # the workers' envs hold no copy of the reward being learned: it labels each batch here, as it arrives
+        from rlblocks.collectors.learned_reward import LearnedReward
+
+        make, relabel = (lambda: make_env(cfg, cfg.seed)), LearnedReward(reward, original_key="true_reward")
+    collector = make_collector(make, actor, frames_per_batch=cfg.episodes_per_batch * cfg.max_steps,
+                               total_frames=-1, backend=cfg.backend, workers=cfg.workers, seed=cfg.seed,
+                               postproc=relabel,
                                reset_at_each_iter=True)  # whole episodes from a reset (see maxent_irl_continuous)
     logger = CSVLogger(exp_name="maxent-irl-pointmaze", log_dir=str(out))
+    table = MetricsCSV(out / logs[0] / "metrics.csv", step="iteration")  # a row per IRL iteration
     bar = tqdm(total=cfg.iterations, desc=prog, unit="it")
 
     def log(i, m):
         for key, value in m.items():
             logger.log_scalar(key.replace("/", "_"), value, step=i + 1)
+        table.log(i + 1, m)
         bar.set_postfix(gap=f"{m['feature_gap']:.3f}", success=f"{m.get('success_rate', float('nan')):.2f}")
         bar.update(1)
         if i == cfg.iterations - 1:  # the last iterate, evaluated beside the selected one
@@ -318,8 +335,8 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
                 if cfg.eval_episodes else ""))
     summary["png"] = str(plot(reward, cfg, metrics, out / "maxent_irl_pointmaze.png", title))
     env.close()
-    print(f"{prog}: {summary['frames']} frames, {cfg.iterations} iterations in {seconds:.1f} s; {title}; "
-          f"saved {summary['png']}")
+    print(f"{prog}: {summary['frames']} frames, {cfg.iterations} iterations in {seconds:.1f} s; {title}")
+    print(f"{prog}: metrics {table.path}, plot {summary['png']}, checkpoint {run.checkpoint}")
     return summary
 
 

@@ -2,16 +2,18 @@
 
 One top-to-bottom loop behind the recipes ``reinforce-cartpole``, ``ppo-pendulum``, ``trpo-pendulum``,
 ``npg-pendulum``, ``ppo-hopper`` and ``trpo-hopper`` (they differ only in defaults). ``--loss torchrl-ppo``
-runs TorchRL's ``ClipPPOLoss`` in the identical loop. Collects with ``torchrl.collectors.Collector``
-(``MultiSyncCollector`` with ``--workers N``) over ``--num-envs`` copies of the env stepped together in each
-process, computes GAE once per batch with TorchRL's estimator, shuffles minibatches with one gather per epoch,
-logs to CSV, checkpoints (``--resume``), and plots the learning curve. The continuous-action policy is by default
-stable-baselines3's: a Gaussian with a state-independent log-std whose samples the env clips to the action
-bounds (``--policy tanh-normal`` for TorchRL's TanhNormal instead); the collector samples it through
+runs TorchRL's ``ClipPPOLoss`` in the identical loop. Collects with ``rlblocks.collectors.make_collector``
+(``--backend direct``: one ``Collector`` here; ``process`` / ``ray``: ``--workers N`` processes or Ray actors) over
+``--num-envs`` copies of the env stepped together in each worker, computes GAE once per batch with TorchRL's
+estimator, shuffles minibatches with one gather per epoch, logs to CSV (TorchRL's per-scalar files and one
+``metrics.csv``, a row per batch), checkpoints (``--resume``), and plots the learning curve. The continuous-action
+policy is by default stable-baselines3's: a Gaussian with a state-independent log-std whose samples the env clips
+to the action bounds (``--policy tanh-normal`` for TorchRL's TanhNormal instead); the collector samples it through
 ``rlblocks.modules.GaussianSampler`` (the actor's parameters, without the distribution object per step). The
 defaults are stable-baselines3's (orthogonal init, Adam eps 1e-5, standardised advantages, 0.5 x MSE critic).
 
     rlblocks run ppo-pendulum --total-frames 100000 --seed 0
+    rlblocks run ppo-pendulum --backend ray --workers 2 --num-envs 4
 """
 
 from __future__ import annotations
@@ -24,18 +26,27 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from rlblocks.collectors.build import make_collector, reseed_collector
 from rlblocks.collectors.fast_rollout import VectorGymEnv, epoch_minibatches, loss_data_keys
-from rlblocks.recipes._config import flag, parse_config, registered_env, valid_device
+from rlblocks.recipes._config import (
+    BACKEND_HELP,
+    WORKERS_HELP,
+    check_workers,
+    flag,
+    parse_config,
+    registered_env,
+    valid_backend,
+    valid_device,
+)
 from rlblocks.recipes.common import (
+    MetricsCSV,
     RunDir,
     default_out_dir,
     load_checkpoint,
     make_adam,
-    make_collector,
     orthogonal_init_,
     plot_learning_curve,
     recipe_name,
-    reseed_collector,
     save_checkpoint,
     seed_everything,
 )
@@ -77,7 +88,8 @@ class Config:
     policy: str = flag("normal", f"continuous-action policy, one of {POLICIES}")
     num_envs: int = flag(8, "env copies stepped together per collector process", range="[1, inf)")
     compile: bool = flag(False, "torch.compile the minibatch loss (pays on long runs)", shapes_run=False)
-    workers: int = flag(1, "collector processes (MultiSyncCollector when > 1)", range="[1, inf)")
+    backend: str = flag("direct", BACKEND_HELP, check=valid_backend, shapes_run=False)
+    workers: int = flag(1, WORKERS_HELP, range="[1, inf)")
     threads: int = flag(1, "torch intra-op threads (0: torch's default); a 64-wide MLP on CPU runs fastest on one, "
                         "several threads thrash on a loaded box", range="[0, inf)", shapes_run=False)
     seed: int = flag(0, "random seed", range="[0, inf)")
@@ -187,6 +199,7 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
         raise SystemExit(f"--loss must be one of {LOSSES}; got {cfg.loss!r}")
     if cfg.policy not in POLICIES:
         raise SystemExit(f"--policy must be one of {POLICIES}; got {cfg.policy!r}")
+    check_workers(cfg.backend, cfg.workers)
     if cfg.frames_per_batch % (cfg.num_envs * cfg.workers):
         raise SystemExit(f"--frames-per-batch ({cfg.frames_per_batch}) must be a multiple of --num-envs x --workers"
                          f" ({cfg.num_envs} x {cfg.workers})")
@@ -228,20 +241,23 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
     from torchrl.record.loggers import CSVLogger
 
     logger = CSVLogger(exp_name=cfg.loss, log_dir=str(out))
+    table = MetricsCSV(out / cfg.loss / "metrics.csv")  # one row per batch, beside TorchRL's per-scalar files
 
     def checkpoint() -> None:
         save_checkpoint(run.checkpoint, modules=modules, optimizers=optims, frames=frames,
                         extra={"curve": curve, "csv_rows": run.csv_rows(logs)})
 
-    start, start_cpu = time.perf_counter(), time.process_time()
-    summary = {"frames": frames, "train_return": float("nan")}
+    start, start_cpu, first_frame = time.perf_counter(), time.process_time(), frames
+    summary = {"frames": frames, "train_return": float("nan"), "collector_seconds": 0.0}
     if remaining > 0:
         collector = make_collector(
             lambda: make_env(cfg.env, cfg.device, cfg.num_envs), collection_policy(actor),
             frames_per_batch=cfg.frames_per_batch,
-            total_frames=remaining, workers=cfg.workers, device=cfg.device, seed=cfg.seed + frames,
+            total_frames=remaining, backend=cfg.backend, workers=cfg.workers, device=cfg.device,
+            seed=cfg.seed + frames,
         )
-        bar = tqdm(total=cfg.total_frames, initial=frames, desc=f"{prog} [{cfg.loss}]", unit="frames")
+        summary["collector_seconds"] = time.perf_counter() - start  # building it (a Ray start: several seconds)
+        bar = tqdm(total=frames + remaining, initial=frames, desc=f"{prog} [{cfg.loss}]", unit="frames")
         for batch in collector:
             metrics = update(cfg, loss, optim, batch, natural, minibatch_loss)
             frames += batch.numel()
@@ -254,6 +270,7 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
                 bar.set_postfix(ret=f"{ret:.1f}")
             for key, value in metrics.items():
                 logger.log_scalar(key, value, step=frames)
+            table.log(frames, metrics)
             bar.update(batch.numel())
             collector.update_policy_weights_()
             if (frames // cfg.frames_per_batch) % cfg.checkpoint_every == 0 and frames < cfg.total_frames:
@@ -270,6 +287,7 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
         checkpoint()
     seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - start_cpu
     summary.update(frames=frames, seconds=seconds, cpu_seconds=cpu_seconds,
+                   frames_per_second=(frames - first_frame) / max(seconds, 1e-9),
                    train_return=curve[1][-1] if curve[1] else float("nan"))
     if cfg.eval_episodes:
         summary["eval_return"] = evaluate(env, actor, cfg.eval_episodes)
@@ -277,8 +295,11 @@ def main(argv=None, prog: str = "policy-gradient", defaults: dict | None = None)
     if curve[0]:
         plot_learning_curve({cfg.loss: curve}, out / "learning_curve.png", title=f"{cfg.env}: {cfg.loss}")
     train = f"final train return {summary['train_return']:.1f}" if curve[1] else "no episode ended in training"
-    print(f"{prog}: {frames} frames in {seconds:.1f} s, {train}"
+    print(f"{prog}: {frames} frames in {seconds:.1f} s ({summary['frames_per_second']:.0f} frames/s), {train}"
           + (f", eval return {summary['eval_return']:.1f}" if "eval_return" in summary else ""))
+    png = out / "learning_curve.png"
+    print(f"{prog}: metrics {table.path}, learning curve {png if png.is_file() else '(none: no episode ended)'},"
+          f" checkpoint {run.checkpoint}")
     return summary
 
 

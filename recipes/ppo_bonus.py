@@ -3,9 +3,10 @@
 The chain (``rlblocks.envs.chain``): ``--chain`` states, start at the left end; going left at the left end pays
 0.01, going right at the right end pays 1, episodes of ``--horizon`` steps. Plain PPO finds the 0.01 and stays there;
 with ``IntrinsicBonus(CountBonus(S))`` in the env (reward ``r + beta / sqrt(N(s'))``, counts of the states reached)
-the same PPO walks to the far end. One-hot observations, ``torchrl.collectors.Collector`` (``MultiSyncCollector``
-with ``--workers N``, counts then shared across processes), GAE, our ``PPOLoss``. Logs CSV per variant, prints the
-frame at which the far reward was first reached and the greedy policy's return, and saves a PNG of both curves.
+the same PPO walks to the far end. One-hot observations, ``rlblocks.collectors.make_collector`` (``--backend process
+--workers N``: the counts are shared across the processes), GAE, our ``PPOLoss``. Logs CSV per variant (TorchRL's
+per-scalar files and a ``metrics.csv``), prints the frame at which the far reward was first reached and the greedy
+policy's return, and saves a PNG of both curves.
 
     rlblocks run ppo-bonus --chain 20 --total-frames 20000 --seed 0
 """
@@ -18,12 +19,13 @@ from pathlib import Path
 
 import torch
 
+from rlblocks.collectors.build import make_collector
 from rlblocks.collectors.fast_rollout import epoch_minibatches, loss_data_keys
-from rlblocks.recipes._config import flag, parse_config
+from rlblocks.recipes._config import BACKEND_HELP, WORKERS_HELP, check_workers, flag, parse_config, valid_backend
 from rlblocks.recipes.common import (
+    MetricsCSV,
     RunDir,
     load_checkpoint,
-    make_collector,
     recipe_name,
     save_checkpoint,
     seed_everything,
@@ -42,7 +44,8 @@ class Config:
     total_frames: int = flag(20_000, "environment steps per variant", range="[1, inf)")
     frames_per_batch: int = flag(1_000, "steps per batch (all envs and workers)", range="[1, inf)")
     num_envs: int = flag(10, "chain copies stepped together per collector process", range="[1, inf)")
-    workers: int = flag(1, "collector processes (MultiSyncCollector when > 1)", range="[1, inf)")
+    backend: str = flag("direct", BACKEND_HELP, check=valid_backend, shapes_run=False)
+    workers: int = flag(1, WORKERS_HELP, range="[1, inf)")
     epochs: int = flag(4, "PPO passes over each batch", range="[1, inf)")
     minibatch_size: int = flag(250, "samples per gradient step", range="[1, inf)")
     lr: float = flag(3e-3, "Adam learning rate", range="(0, inf)")
@@ -62,8 +65,7 @@ def make_env(cfg: Config, bonus=None, seed: int | None = None):
     from torchrl.envs import RewardSum, StepCounter, TransformedEnv
 
     from rlblocks.collectors.bonus_transforms import IntrinsicBonus
-    from rlblocks.envs import TabularMDPEnv
-    from rlblocks.envs.chain import chain
+    from rlblocks.envs import TabularMDPEnv, chain
 
     mdp = chain(cfg.chain, small_reward=cfg.small_reward, gamma=cfg.gamma)
     env = TransformedEnv(TabularMDPEnv(mdp, num_envs=cfg.num_envs, observation="onehot", seed=seed),
@@ -114,8 +116,9 @@ def train(cfg: Config, variant: str) -> dict:
     loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=cfg.gae_lambda)
     optim = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
     collector = make_collector(lambda: make_env(cfg, bonus), actor, frames_per_batch=cfg.frames_per_batch,
-                               total_frames=cfg.total_frames, workers=cfg.workers, seed=cfg.seed)
+                               total_frames=cfg.total_frames, backend=cfg.backend, workers=cfg.workers, seed=cfg.seed)
     logger = CSVLogger(exp_name=variant, log_dir=cfg.out_dir)
+    table = MetricsCSV(Path(cfg.out_dir) / variant / "metrics.csv")
     frames, first_far, curve = 0, None, ([], [], [])
     for batch in collector:
         frames += batch.numel()
@@ -129,6 +132,7 @@ def train(cfg: Config, variant: str) -> dict:
         curve[2].append(float(returns.mean()) if returns.numel() else 0.0)
         logger.log_scalar("far_reward_fraction", far, step=frames)
         logger.log_scalar("episode_return", curve[2][-1], step=frames)
+        table.log(frames, {"far_reward_fraction": far, "episode_return": curve[2][-1]})
         with torch.no_grad():
             loss.value_estimator(batch)
         flat = batch.reshape(-1).select(*loss_data_keys(loss), strict=False)
@@ -179,6 +183,11 @@ def main(argv=None, prog: str = "ppo-bonus", defaults: dict | None = None) -> di
     bad = [v for v in variants if v not in VARIANTS]
     if bad or not variants:
         raise SystemExit(f"--variants takes a comma-separated subset of {VARIANTS}; got {cfg.variants!r}")
+    check_workers(cfg.backend, cfg.workers)
+    if cfg.backend == "ray" and "count" in variants:
+        raise SystemExit("--backend ray with the count variant: its visit counts are shared through this machine's "
+                         "/dev/shm, which Ray workers on other nodes do not see: pass --backend process, or "
+                         "--variants plain")
     if cfg.frames_per_batch % (cfg.num_envs * cfg.workers):
         raise SystemExit(f"--frames-per-batch ({cfg.frames_per_batch}) must be a multiple of --num-envs x --workers "
                          f"({cfg.num_envs} x {cfg.workers})")
@@ -201,7 +210,9 @@ def main(argv=None, prog: str = "ppo-bonus", defaults: dict | None = None) -> di
         print(f"{prog} [{variant}]: {res['frames']} frames in {time.perf_counter() - start:.1f} s; far reward first "
               f"reached at frame {first}; share of the last batch's episodes reaching it "
               f"{res['final_far_fraction']:.2f}; greedy return {res['greedy_return']:.2f}")
-    plot(results, Path(cfg.out_dir) / "ppo_bonus.png", title=f"chain of {cfg.chain} states, seed {cfg.seed}")
+    png = plot(results, Path(cfg.out_dir) / "ppo_bonus.png", title=f"chain of {cfg.chain} states, seed {cfg.seed}")
+    tables = ", ".join(str(Path(cfg.out_dir) / v / "metrics.csv") for v in variants)
+    print(f"{prog}: metrics {tables}, plot {png}, checkpoint {run.checkpoint}")
     return results
 
 

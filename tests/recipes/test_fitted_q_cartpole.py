@@ -71,3 +71,24 @@ def test_bad_arguments_are_rejected(tmp_path):
         main(["--loss", "sarsa", "--out-dir", str(tmp_path)])
     with pytest.raises(SystemExit, match="must be >= 1"):
         main(["--updates-per-batch", "0", "--out-dir", str(tmp_path)])
+
+
+def test_backend_and_workers_are_checked_before_anything_is_written(tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit, match="--workers 2 with --backend direct .* pass --backend process"):
+        main([*TINY, "--workers", "2", "--out-dir", str(out)])
+    with pytest.raises(SystemExit, match=r"--frames-per-batch \(20\) must be a multiple of --workers \(3\)"):
+        main([*TINY, "--backend", "process", "--workers", "3", "--out-dir", str(out)])
+    assert not out.exists()
+
+
+def test_metrics_csv_has_a_row_per_batch(runs):
+    import csv
+
+    summary, path = runs["fitted-q"]
+    with (path / "fitted-q" / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["frames"]) for r in rows] == list(range(20, 201, 20))
+    assert all(r["loss"] == "" for r in rows[:4]) and all(r["loss"] != "" for r in rows[4:])  # learning starts at 100
+    returns = [float(r["train_return"]) for r in rows if r["train_return"]]
+    assert returns and returns[-1] == summary["train_return"]

@@ -39,3 +39,59 @@ def test_maxent_irl_pointmaze_tiny(tmp_path):
     assert Path(summary["png"]).stat().st_size > 20_000
     with pytest.raises(SystemExit, match="not a free cell"):
         maxent_irl_pointmaze.main(["--start", "2,2", "--out-dir", str(tmp_path / "bad")])
+
+
+TINY = ["--start", "3,2", "--goal", "3,3", "--max-steps", "40", "--record-episodes", "2", "--iterations", "2",
+        "--policy-steps", "1", "--episodes-per-batch", "2", "--epochs", "1", "--minibatch-size", "40",
+        "--hidden", "16", "--eval-episodes", "1", "--bc-steps", "20"]
+
+
+def test_workers_must_split_the_episodes(tmp_path):
+    with pytest.raises(SystemExit, match="--episodes-per-batch 2 must be a multiple of --workers 3"):
+        maxent_irl_pointmaze.main([*TINY, "--backend", "process", "--workers", "3", "--out-dir", str(tmp_path / "r")])
+    with pytest.raises(SystemExit, match="pass --backend process"):
+        maxent_irl_pointmaze.main([*TINY, "--workers", "2", "--out-dir", str(tmp_path / "r")])
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.slow
+def test_process_workers_get_the_learned_reward_from_the_trainer(tmp_path):
+    """Two worker processes; the learned reward labels their batches here: the IRL loop reads the same keys."""
+    summary = maxent_irl_pointmaze.main([*TINY, "--backend", "process", "--workers", "2", "--out-dir", str(tmp_path)])
+    assert summary["frames"] == 2 * 2 * 40 and summary["iterations"] == 2
+    assert math.isfinite(summary["feature_gap_first"]) and summary["feature_gap_first"] > 0
+    assert math.isfinite(summary["policy_learned_return"]) and math.isfinite(summary["expert_learned_return"])
+    # the batches carried the env's own reward as true_reward beside the learned one (else no true_return logged)
+    scalars = tmp_path / "maxent-irl-pointmaze" / "scalars"
+    assert len((scalars / "true_return.csv").read_text().splitlines()) == 2
+    rows = (tmp_path / "maxent-irl-pointmaze" / "metrics.csv").read_text().splitlines()
+    assert rows[0].startswith("iteration,") and "true_return" in rows[0].split(",") and len(rows) == 3
+
+
+def test_labelling_each_batch_equals_the_reward_in_the_env():
+    """What --backend process / ray do (the learned reward labels the batch here) gives the env transform's values."""
+    from rlblocks.collectors.build import make_collector
+    from rlblocks.collectors.learned_reward import LearnedReward
+    from rlblocks.imitation.maxent_irl_features import LinearReward, RBFFeatures, StateActionFeatures
+
+    cfg = maxent_irl_pointmaze.Config(start="3,2", goal="3,3", max_steps=40)
+    reward = LinearReward(StateActionFeatures(RBFFeatures.grid([-1.5, -1.5], [1.5, 1.5], [3, 3], dims=[0, 1])))
+    with torch.no_grad():
+        for p in reward.parameters():
+            p.normal_()
+    batches = []
+    for make, postproc in [(lambda: maxent_irl_pointmaze.make_env(cfg, 0, reward), None),
+                           (lambda: maxent_irl_pointmaze.make_env(cfg, 0), LearnedReward(reward,
+                                                                                         original_key="true_reward"))]:
+        collector = make_collector(make, None, frames_per_batch=40, total_frames=40, seed=0, postproc=postproc,
+                                   reset_at_each_iter=True)
+        torch.manual_seed(0)  # the same random actions
+        batches.append(next(iter(collector)))
+        collector.shutdown()
+    in_env, labelled = batches
+    assert torch.equal(in_env["action"], labelled["action"])
+    assert in_env["next", "reward"].abs().sum() > 0 and not torch.equal(in_env["next", "reward"],
+                                                                        in_env["next", "true_reward"])
+    assert torch.equal(in_env["next", "true_reward"], labelled["next", "true_reward"])
+    # the same values up to float rounding (one call over the batch instead of one per step)
+    torch.testing.assert_close(in_env["next", "reward"], labelled["next", "reward"], rtol=1e-6, atol=1e-6)

@@ -45,7 +45,7 @@ def test_bad_loss_name_is_rejected(tmp_path):
         main(["--loss", "a2c", "--out-dir", str(tmp_path)])
 
 
-WORKERS = pytest.param(["--num-envs", "4", "--workers", "2"], marks=[pytest.mark.slow])
+WORKERS = pytest.param(["--num-envs", "4", "--backend", "process", "--workers", "2"], marks=[pytest.mark.slow])
 LAYOUTS = [["--num-envs", "1", "--policy", "tanh-normal"], WORKERS]
 
 
@@ -77,3 +77,71 @@ def test_orthogonal_init_matches_stable_baselines3_gains():
     torch.testing.assert_close(hidden @ hidden.T, 2.0 * torch.eye(64), atol=1e-5, rtol=0)
     torch.testing.assert_close(head.norm(), torch.tensor(0.01), atol=1e-6, rtol=0)
     assert all(torch.count_nonzero(m.bias) == 0 for m in layers)
+
+
+def test_metrics_csv_has_a_header_and_a_row_per_batch_equal_to_the_scalar_logs(tmp_path, capsys):
+    main([*TINY, "--total-frames", "384", "--num-envs", "1", "--out-dir", str(tmp_path)], prog="ppo-pendulum",
+         defaults=RECIPES["ppo-pendulum"][2])
+    import csv
+
+    with (tmp_path / "ppo" / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["frames"]) for r in rows] == [128, 256, 384]
+    scalar = (tmp_path / "ppo" / "scalars" / "loss_objective.csv").read_text().splitlines()  # TorchRL's: step,value
+    assert [float(r["loss_objective"]) for r in rows] == pytest.approx([float(line.split(",")[1]) for line in scalar])
+    last = capsys.readouterr().out.strip().splitlines()[-1]  # where everything is, in one line
+    for name in ("ppo/metrics.csv", "learning_curve.png", "checkpoint.pt"):
+        assert str(tmp_path / name) in last and (tmp_path / name).is_file()
+
+
+def test_metrics_csv_widens_for_a_new_metric_and_continues_an_existing_file(tmp_path):
+    from rlblocks.recipes.common import MetricsCSV
+
+    path = tmp_path / "log" / "metrics.csv"
+    table = MetricsCSV(path)
+    table.log(10, {"a": 1.5})
+    table.log(20, {"a": 2.0, "b": -1.0})  # b first seen here: a new column, earlier rows get an empty cell
+    table.log(30, {"b": 3.0})
+    assert path.read_text().splitlines() == ["frames,a,b", "10,1.5,", "20,2.0,-1.0", "30,,3.0"]
+    MetricsCSV(path).log(40, {"a": 4.0})  # a resumed run keeps the columns
+    assert path.read_text().splitlines()[-1] == "40,4.0,"
+    assert not (tmp_path / "log" / "metrics.csv.tmp").exists()
+    (tmp_path / "other.csv").write_text("step,value\n1,2\n")
+    with pytest.raises(SystemExit, match="not a metrics file of this run"):
+        MetricsCSV(tmp_path / "other.csv")
+    assert (tmp_path / "other.csv").read_text() == "step,value\n1,2\n"
+
+
+def test_cli_without_arguments_prints_the_help(capsys):
+    from rlblocks.cli import main as cli_main
+
+    assert cli_main([]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: rlblocks") and "list" in out and "run" in out and "ppo-pendulum" in out
+
+
+@pytest.mark.parametrize(("argv", "hint"), [
+    (["run", "ppo-pendulm"], "Did you mean 'ppo-pendulum'?"),
+    (["run", "dagger"], "Did you mean 'dagger-fetchreach'?"),
+    (["lsit"], "Did you mean 'list'?"),
+    (["ppo-pendulum"], "type rlblocks run ppo-pendulum"),
+])
+def test_cli_typos_get_a_did_you_mean(argv, hint, capsys):
+    from rlblocks.cli import main as cli_main
+
+    with pytest.raises(SystemExit) as err:
+        cli_main(argv)
+    assert err.value.code == 2 and hint in capsys.readouterr().err
+
+
+def test_cli_list_into_a_closed_pipe_ends_without_a_traceback():
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "rlblocks.cli", "list"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.close()  # as `| head` does once it has its lines
+    with proc.stderr:
+        err = proc.stderr.read().decode()
+    proc.wait()
+    assert "Traceback" not in err and "BrokenPipe" not in err and proc.returncode == 1

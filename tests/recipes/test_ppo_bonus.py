@@ -38,5 +38,13 @@ def test_recipe_is_registered_and_rejects_bad_variants(tmp_path):
 
 @pytest.mark.slow
 def test_two_workers_share_the_counts(tmp_path):
-    results = main(["--variants", "count", "--workers", "2", "--total-frames", "4000", "--out-dir", str(tmp_path)])
+    results = main(["--variants", "count", "--backend", "process", "--workers", "2", "--total-frames", "4000",
+                    "--out-dir", str(tmp_path)])
     assert results["count"]["visits"] == results["count"]["frames"] == 4000
+
+
+def test_ray_backend_refuses_the_shared_counts(tmp_path):
+    pytest.importorskip("ray")  # without Ray, --backend ray stops earlier, naming pip install 'rlblocks[ray]'
+    with pytest.raises(SystemExit, match="--backend ray with the count variant.*pass --backend process"):
+        main([*BUDGET, "--backend", "ray", "--workers", "2", "--out-dir", str(tmp_path / "run")])
+    assert not (tmp_path / "run").exists()
