@@ -1,38 +1,31 @@
 """Building rlblocks' small C++ CPU kernels on first use (``torch.utils.cpp_extension.load_inline``).
 
-Each kernel module (``modules.thompson_kernel``, ``modules.count_kernels``, ``envs.bandit_kernels``) hands its
-source and flags to ``build``. The extension's name is a hash of the source, the flags, torch's version and the
-CPU's flags, so torch's extension cache (``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``) builds
-anew when any of them changes (``-march=native``) and otherwise loads the build of an earlier process in about a
-second.
+The kernels are real ``.cpp`` files shipped beside the Python that calls them (``envs/bandits/pulls.cpp``,
+``modules/bandits/counts.cpp``, ``modules/bandits/thompson.cpp``); each caller holds a ``LazyExtension`` that reads
+its file (with the ``#include "..."`` headers of this folder, e.g. ``splitmix64.h``, written in) and hands the text
+and flags to ``build``. The extension's name is a hash of that text, the flags, torch's version and the CPU's flags,
+so torch's extension cache (``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``) builds anew when any of
+them changes (``-march=native``) and otherwise loads the build of an earlier process in about a second.
 """
 
 from __future__ import annotations
 
 import hashlib
 import platform
+import re
 import shutil
+from pathlib import Path
 
 import torch
 
-__all__ = ["SPLITMIX64", "LazyExtension", "arm_index_error", "build", "native_available", "random_keys"]
+__all__ = ["EXTENSIONS", "HEADERS", "LazyExtension", "arm_index_error", "build", "native_available", "random_keys",
+           "read_source"]
 
-# The C++ head of the kernels that draw random numbers: the headers and SplitMix64's finaliser (Steele, Lea & Flood
-# 2014, "Fast splittable pseudorandom number generators"); the j-th word of a stream is mix64(key + j * 0x9E37...).
-SPLITMIX64 = r"""
-#include <torch/extension.h>
-#include <cmath>
-#include <cstdint>
-#include <vector>
-
-static inline uint64_t mix64(uint64_t z) {
-  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ULL;
-  z = (z ^ (z >> 27)) * 0x94D049BB133111EBULL;
-  return z ^ (z >> 31);
-}
-"""
+HEADERS = Path(__file__).parent  # where the kernels' shared headers (``splitmix64.h``) live
+_LOCAL_INCLUDE = re.compile(r'^#include "([^"]+)"[ \t]*$', re.MULTILINE)
 
 _built: dict[str, object] = {}
+EXTENSIONS: list[LazyExtension] = []  # every LazyExtension made (one per kernel file), in the order of their imports
 
 
 def random_keys(n: int, generator: torch.Generator | None = None, device=None) -> list[int]:
@@ -77,20 +70,42 @@ def build(name: str, source: str, functions: list[str], flags: list[str], ldflag
     return _built[full]
 
 
-class LazyExtension:
-    """A kernel module's extension, built by :func:`build` at the first call and then held: ``ext()`` is the
-    compiled module (the hot paths call it every step, so it must not rehash the source each time)."""
+def read_source(path: str | Path) -> str:
+    """The C++ source at ``path`` with each ``#include "name"`` line replaced by the file ``name`` of ``HEADERS``
+    (once each, as ``#pragma once`` would): one self-contained text for ``build``, so its hash covers the headers."""
+    seen: set[str] = set()
 
-    def __init__(self, name: str, source: str, functions: list[str], flags: list[str], ldflags: list[str] = (), *,
-                 what: str, fallback: str) -> None:
-        self._args = (name, source, functions, flags, ldflags)
-        self._what, self._fallback = what, fallback
-        self._module = None
+    def expand(match: re.Match) -> str:
+        name = match.group(1)
+        if name in seen:
+            return ""
+        seen.add(name)
+        header = HEADERS / name
+        if not header.is_file():
+            raise FileNotFoundError(f"{path} includes {name!r}, which is not in {HEADERS}: ship it as package data")
+        return _LOCAL_INCLUDE.sub(expand, header.read_text())
+
+    return _LOCAL_INCLUDE.sub(expand, Path(path).read_text())
+
+
+class LazyExtension:
+    """A kernel's extension, built from its ``.cpp`` file by :func:`build` at the first call and then held:
+    ``ext()`` is the compiled module (the hot paths call it every step, so it must not reread or rehash the source
+    each time). ``functions`` are the C++ functions bound to Python."""
+
+    def __init__(self, name: str, source: str | Path, functions: list[str], flags: list[str],
+                 ldflags: list[str] = (), *, what: str, fallback: str) -> None:
+        self.name, self.source, self.functions = name, Path(source), list(functions)
+        self.flags, self.ldflags = list(flags), list(ldflags)
+        self.what, self.fallback = what, fallback
+        self.module = None
+        EXTENSIONS.append(self)
 
     def __call__(self):
-        if self._module is None:
-            self._module = build(*self._args, what=self._what, fallback=self._fallback)
-        return self._module
+        if self.module is None:
+            self.module = build(self.name, read_source(self.source), self.functions, self.flags, self.ldflags,
+                                what=self.what, fallback=self.fallback)
+        return self.module
 
 
 def arm_index_error(action, row: int, num_arms: int, batch_shape) -> ValueError:

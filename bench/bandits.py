@@ -34,11 +34,9 @@ import time
 import numpy as np
 import torch
 
-from rlblocks.collectors.bandit_loop import run_bandit
+from rlblocks.collectors.bandits import run_bandit
 from rlblocks.envs.bandits import BanditEnv, ContextualBanditEnv
-from rlblocks.modules.bandits import UCB1
-from rlblocks.modules.linucb import LinUCB
-from rlblocks.modules.thompson import ThompsonSampling
+from rlblocks.modules.bandits import UCB1, LinUCB, ThompsonSampling
 
 K, DIM, GAP = 10, 10, 0.1
 TARGETS = {"UCB1": 2300.0, "UCB1 tensor": 2300.0, "Thompson": 340.0, "Thompson cheng": 340.0}

@@ -1,7 +1,6 @@
 """TorchRL environments and the tabular MDP factories of the course."""
 
 from .bandits import BanditEnv, ContextualBanditEnv
-from .chain import chain
 from .control import (
     LinearQuadraticEnv,
     angle_normalize,
@@ -11,8 +10,9 @@ from .control import (
     pendulum_dynamics,
 )
 from .goal_env import GOAL_KEYS, GoalFlatten, SuccessReader, make_goal_env
-from .tabular import TabularMDPEnv
-from .tabular_mdps import GRID_ACTIONS, gridworld, random_mdp, river_swim
+from .gridworld_plot import plot_gridworld
+from .tabular_mdp_env import TabularMDPEnv
+from .tabular_mdps import GRID_ACTIONS, chain, gridworld, random_mdp, river_swim
 
 __all__ = [
     "BanditEnv",
@@ -31,6 +31,7 @@ __all__ = [
     "make_goal_env",
     "pendulum_cost",
     "pendulum_dynamics",
+    "plot_gridworld",
     "random_mdp",
     "river_swim",
 ]

@@ -1,12 +1,19 @@
 """rlblocks.modules (components land here issue by issue; see README)."""
 
-from .bandits import UCB1, BanditAgent, EpsilonGreedy
+from .bandits import (
+    UCB1,
+    BanditAgent,
+    EpsilonGreedy,
+    LinUCB,
+    ThompsonSampling,
+    sample_beta,
+    sample_gamma,
+    sherman_morrison,
+)
 from .bonuses import CountBonus, HashCountBonus, RNDBonus, count_bonus, simhash_bits, simhash_code
 from .controllers import LinearFeedbackPolicy, MPCPolicy
 from .gaussian_sampler import GaussianSampler
-from .linucb import LinUCB, sherman_morrison
-from .tabular import TabularPolicy
-from .thompson import ThompsonSampling, sample_beta, sample_gamma
+from .tabular_policy import TabularPolicy
 
 __all__ = [
     "CountBonus",

@@ -17,3 +17,41 @@ def test_the_extension_name_follows_source_and_flags():
     names = [_native._extension_name("rlblocks_test_key", source, flags, [])
              for source, flags in [("a", ["-O1"]), ("a", ["-O2"]), ("b", ["-O1"]), ("a", ["-O1"])]]
     assert len(set(names[:3])) == 3 and names[0] == names[3]
+
+
+def test_read_source_writes_in_each_local_header_once(tmp_path):
+    # the kernels' text is self-contained (its hash covers the header); a second include of the same header adds
+    # nothing, as its include guard would; <system> headers are left to the compiler
+    cpp = tmp_path / "k.cpp"
+    cpp.write_text('#include "splitmix64.h"\n#include <vector>\n#include "splitmix64.h"\nint f() { return 1; }\n')
+    text = _native.read_source(cpp)
+    header = (_native.HEADERS / "splitmix64.h").read_text()
+    assert text == header + "\n#include <vector>\n\nint f() { return 1; }\n"
+    assert text.count("static inline uint64_t mix64") == 1
+
+
+def test_read_source_names_a_missing_header(tmp_path):
+    cpp = tmp_path / "k.cpp"
+    cpp.write_text('#include "nowhere.h"\n')
+    with pytest.raises(FileNotFoundError, match=r"k\.cpp includes 'nowhere\.h', which is not in .*package data"):
+        _native.read_source(cpp)
+
+
+def test_every_kernel_source_is_shipped_as_package_data():
+    # each LazyExtension reads a file beside its module: it must exist and match pyproject's package-data patterns
+    import fnmatch
+    import tomllib
+    from pathlib import Path
+
+    import rlblocks.envs.bandits.fused  # noqa: F401  (their kernels register in _native.EXTENSIONS)
+    import rlblocks.modules.bandits.fused  # noqa: F401
+
+    root = Path(_native.__file__).parent
+    data = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["*"]
+    sources = [ext.source for ext in _native.EXTENSIONS]
+    assert {s.name for s in sources} == {"pulls.cpp", "counts.cpp", "thompson.cpp"}
+    for source in sources:
+        assert source.is_file(), source
+        assert any(fnmatch.fnmatch(source.name, pattern) for pattern in data), (source.name, data)
+        assert _native.read_source(source)  # its headers resolve
+    assert any(fnmatch.fnmatch("splitmix64.h", pattern) for pattern in data)

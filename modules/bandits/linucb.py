@@ -1,5 +1,6 @@
 """LinUCB with disjoint linear models (Li, Chu, Langford & Schapire 2010, "A contextual-bandit approach to
-personalized news article recommendation", Algorithm 1), batched over instances, with rank-one inverse updates."""
+personalized news article recommendation", Algorithm 1), batched over instances, with rank-one inverse updates; the
+agent conventions are ``agent.py``'s."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from .bandits import BanditAgent
+from .agent import BanditAgent
 
 __all__ = ["LinUCB", "linucb_products", "linucb_rank_one", "linucb_scores", "sherman_morrison"]
 
@@ -92,9 +93,6 @@ class LinUCB(BanditAgent):
             raise ValueError(f"dim (the context size d) must be an int >= 1; got {dim!r}")
         if not (alpha >= 0 and l2 > 0):
             raise ValueError(f"need alpha >= 0 and l2 > 0 (the ridge lambda); got alpha={alpha}, l2={l2}")
-        if kwargs.get("fused"):
-            raise ValueError("LinUCB has no fused C++ kernels (fused=True is for the count-based agents): use "
-                             "compile=True for its torch.compile'd kernels")
         super().__init__(num_arms, batch_size, **kwargs)
         self.dim, self.alpha, self.l2, self.compiled = dim, float(alpha), float(l2), bool(compile)
         dev, dt = self.device, self.counts.dtype
@@ -109,6 +107,11 @@ class LinUCB(BanditAgent):
             self._scores_fn, self._select_fn = _eager_products_and_scores, None
             self._rank_one_fn = linucb_rank_one
         self.reset()
+
+    @classmethod
+    def fused_variant(cls) -> type:
+        raise ValueError("LinUCB has no fused C++ kernels (fused=True is for the count-based agents): use "
+                         "compile=True for its torch.compile'd kernels")
 
     @property
     def a_inv(self) -> Tensor:
@@ -134,15 +137,14 @@ class LinUCB(BanditAgent):
             got = None if context is None else tuple(context.shape)
             raise ValueError(f"LinUCB needs the context shaped {(*lead, self.dim)} ([*B, d], or [*B, T, d] in "
                              f"observe/update); got {got}")
-        stats = self._buffers["stats"]
-        x = context.to(stats.device, stats.dtype)
+        x = context.to(self.stats.device, self.stats.dtype)
         if finite and not bool(torch.isfinite(x).all()):
-            raise self._context_error(x)
+            raise self.context_error(x)
         return x
 
     def _flat(self) -> tuple[Tensor, Tensor]:
-        buf, n, k, d = self._buffers, self.counts[..., 0].numel(), self.num_arms, self.dim
-        return buf["stats"].view(n, d, k, d + 1), buf["b"].view(n, k, d)
+        n, k, d = self.counts[..., 0].numel(), self.num_arms, self.dim
+        return self.stats.view(n, d, k, d + 1), self.b.view(n, k, d)
 
     def _score(self, fn, context: Tensor | None) -> Tensor:
         """``fn(stats, x, alpha) -> (out, y)`` on the flat state; remembers ``y`` for the next ``observe``."""
@@ -165,12 +167,12 @@ class LinUCB(BanditAgent):
         """Rank-one updates of the chosen arms; ``[*B]`` actions with ``[*B, d]`` contexts, or ``[*B, T]`` with
         ``[*B, T, d]`` applied in time order. A bad arm, a non-finite reward or context raises ``ValueError`` and
         writes nothing (a context that ``select`` / ``scores`` just checked is not checked again)."""
-        a, index, r = self._check_step(action, reward)
+        a, index, r = self.check_step(action, reward)
         x = self._check_context(context, tuple(a.shape), finite=False)
         scored = self._scored
         checked = scored is not None and scored[0] is context and scored[1] == context._version
-        self._check_entries(a, r, None if checked else x)
-        self._count(index, r)
+        self.check_entries(a, r, None if checked else x)
+        self.add_counts(index, r)
         if a.ndim > len(self.batch_size):
             for t in range(a.shape[-1]):
                 self._rank_one(a[..., t], r[..., t], x[..., t, :], None)

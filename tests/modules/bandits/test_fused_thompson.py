@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from rlblocks._native import native_available
-from rlblocks.modules.thompson import ThompsonSampling
-from rlblocks.modules.thompson_kernel import beta_argmax, thompson_argmax
+from rlblocks.modules.bandits.fused import beta_argmax, thompson_argmax
+from rlblocks.modules.bandits.thompson import ThompsonSampling
 
 pytestmark = pytest.mark.skipif(not native_available(), reason="needs Linux, a C++ compiler and ninja")
 
@@ -52,7 +52,7 @@ def test_posterior_inside_the_kernel_equals_the_posterior_outside():
 
 
 def test_fused_agent_has_the_regret_law_of_the_tensor_sampler():
-    from rlblocks.collectors.bandit_loop import run_bandit
+    from rlblocks.collectors.bandits import run_bandit
     from rlblocks.envs.bandits import BanditEnv
 
     out = {}

@@ -1,21 +1,6 @@
-"""Batched bandit agents as TensorDict modules: the base class, epsilon-greedy and UCB1 (Thompson sampling:
-``thompson.py``; LinUCB: ``linucb.py``).
-
-Every agent keeps the state of a batch ``[*B]`` of independent instances in registered buffers (``counts [*B, K]``
-``n_a``, ``sums [*B, K]`` ``S_a = sum of rewards of arm a``, plus what the algorithm needs), on the device given at
-construction (``.to()`` moves it), and the rounds observed ``t = sum_a n_a`` (the same in every instance) as the int
-``plays``, saved in ``state_dict`` as extra state. Two layers:
-
-* tensors: ``select(context=None) -> action [*B]`` and ``observe(action, reward, context=None)`` (``[*B]`` for one
-  step or ``[*B, T]`` for T steps at once), the fast path of ``rlblocks.collectors.run_bandit``;
-* TensorDict: ``forward(td)`` writes ``td["action"]`` (so an agent is a ``torchrl.collectors.Collector`` policy) and
-  ``update(td)`` reads ``action``, ``("next", "reward")`` and (contextual agents) ``"observation"`` from a collected
-  TensorDict shaped ``[*B]`` or ``[*B, T]``. Keys are renamed with ``set_keys``.
-
-Ties. ``ties="first"`` takes the lowest arm index among exact maxima (``torch.argmax``'s rule, and mabwiser's);
-``ties="random"`` takes a uniform arm among them with the agent's own ``torch.Generator``. Randomness (exploration,
-posterior samples, random ties) comes only from that generator, seeded by ``seed`` / ``set_seed`` (``None``: from
-torch's global RNG).
+"""The base of the batched bandit agents (``epsilon_greedy.py``, ``ucb1.py``, ``thompson.py``, ``linucb.py``), as
+TensorDict modules in plain torch; ``fused=True`` builds an agent's C++ variant (``fused.py``). The conventions (state,
+the tensor and TensorDict layers, ties, seeding) are in the package docstring, ``rlblocks.modules.bandits``.
 """
 
 from __future__ import annotations
@@ -30,10 +15,9 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
-from .._native import arm_index_error
-from . import count_kernels
+from ..._native import arm_index_error
 
-__all__ = ["BanditAgent", "EpsilonGreedy", "UCB1", "check_arm_dtype"]
+__all__ = ["BanditAgent", "check_arm_dtype"]
 
 
 def check_arm_dtype(action: Tensor) -> None:
@@ -59,18 +43,31 @@ class BanditAgent(TensorDictModuleBase):
     Subclasses implement ``scores(context) -> [*B, K]`` (the arm indices that ``select`` maximises) and extend
     ``reset``/``observe`` for extra state. ``uses_context`` agents read the context key in ``forward``/``update``.
 
-    ``fused=True`` runs the one-step ``observe`` on CPU (and ``UCB1.select`` with ``ties="first"``) as C++ kernels
-    (``count_kernels``: built on first use, ~30 s once per machine, with Linux, a C++ compiler and ninja);
-    multi-step ``[*B, T]`` updates and other devices take the tensor path. Both refuse, with the same words and
-    before writing anything, a float arm, an arm outside ``[0, K)``, a non-finite reward and one outside
-    ``reward_bounds`` (the tensor path: two ``aminmax`` and one host read per update).
+    ``observe`` refuses, before writing anything, a float arm, an arm outside ``[0, K)``, a non-finite reward and one
+    outside ``reward_bounds`` (two ``aminmax`` and one host read per update), with the words of the fused kernels.
+
+    ``fused=True`` is the backend switch: it builds the class's C++ variant instead (``fused_variant``: ``fused.py``'s
+    ``FusedEpsilonGreedy``, ``FusedUCB1``, ``FusedThompsonSampling``), which runs the one-step ``observe`` on CPU (and
+    UCB1's choice, Thompson's draws) as C++ kernels built on first use (~30 s once per machine, with Linux, a C++
+    compiler and ninja); multi-step ``[*B, T]`` updates and other devices take this class's tensor path.
     """
 
     uses_context = False
     default_ties = "first"
     reward_bounds: tuple[float, float] | None = None  # rewards outside raise in observe (None: any finite reward)
-    _bounds_hint = ""  # appended to the error on a reward outside reward_bounds
-    _index = None  # UCB1's count_kernels.UCBIndex with fused=True
+    bounds_hint = ""  # appended to the error on a reward outside reward_bounds
+    fused = False  # whether observe runs the C++ kernel (the fused variants set it)
+
+    def __new__(cls, *args, fused: bool = False, **kwargs):
+        target = cls.fused_variant() if fused else cls
+        return super(BanditAgent, target).__new__(target, *args, **kwargs)
+
+    @classmethod
+    def fused_variant(cls) -> type:
+        """The class that ``fused=True`` builds (a subclass of an agent with kernels has none of its own unless it
+        defines this, e.g. returning a class derived from both it and the fused variant)."""
+        raise ValueError(f"{cls.__name__} has no fused C++ kernels: build it with fused=False, or define "
+                         f"{cls.__name__}.fused_variant")
 
     def __init__(self, num_arms: int, batch_size: Sequence[int] = (), *, ties: str | None = None,
                  seed: int | None = None, device=None, dtype: torch.dtype | None = None, fused: bool = False):
@@ -92,9 +89,6 @@ class BanditAgent(TensorDictModuleBase):
         self._keys = _AcceptedKeys()
         self._sync_keys()
         self.set_seed(seed)
-        self.fused = bool(fused)
-        if self.fused:  # build (or load) the C++ kernels now, so that a missing compiler is said at construction
-            count_kernels.load()
 
     # --- keys, seeding, ties ----------------------------------------------------------------------------------
     def set_keys(self, **kwargs: NestedKey) -> BanditAgent:
@@ -110,10 +104,9 @@ class BanditAgent(TensorDictModuleBase):
         self.in_keys = [self._keys.observation] if self.uses_context else []
         self.out_keys = [self._keys.action]
 
-    # Hot paths read buffers as self._buffers[name]: Module.__getattr__ costs ~2 us a lookup, a few % of a step.
     @property
     def device(self) -> torch.device:
-        return self._buffers["counts"].device
+        return self.counts.device
 
     def set_seed(self, seed: int | None) -> None:
         """Reseed the agent's generator (``None``: a seed drawn from torch's global RNG)."""
@@ -153,13 +146,15 @@ class BanditAgent(TensorDictModuleBase):
         """The arms ``[*B]`` (int64) chosen now in every instance."""
         return self.argmax(self.scores(context))
 
-    def _check_step(self, action: Tensor, reward: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def check_step(self, action: Tensor, reward: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(arms, index, rewards)``: ``action`` as int64 on the state's device, the scatter ``index`` (``[*B, 1]``
+        or ``[*B, T]``) and ``reward`` in the state's dtype shaped like it; raises on shapes or a non-integer arm."""
         b, shape = self.batch_size, action.shape
         if shape[: len(b)] != b or len(shape) > len(b) + 1 or reward.shape != shape:
             raise ValueError(f"observe takes action and reward both shaped [*B] = {tuple(b)} (one step) or [*B, T] "
                              f"(T steps); got action {tuple(shape)}, reward {tuple(reward.shape)}")
         check_arm_dtype(action)
-        counts = self._buffers["counts"]
+        counts = self.counts
         a = action if action.dtype == torch.int64 and action.device == counts.device else \
             action.to(counts.device, torch.int64)
         if reward.dtype != counts.dtype or reward.device != counts.device:
@@ -171,17 +166,12 @@ class BanditAgent(TensorDictModuleBase):
         """Record rewards: ``n_a += 1``, ``S_a += r`` for each (action, reward) pair, ``[*B]`` or ``[*B, T]``; the
         rounds observed so far, ``t = sum_a n_a`` (equal across instances), are the int ``plays``. Arms must be
         integers in ``[0, K)`` and rewards finite (and within ``reward_bounds``): otherwise a ``ValueError`` names the
-        first bad entry and nothing is written. With ``fused=True`` a one-step update on CPU is one C++ call that
-        makes the same checks."""
-        if self.fused:
-            check_arm_dtype(action)  # the kernel itself would convert a float arm
-            if self._observe_fused(action, reward):
-                return
-        a, index, r = self._check_step(action, reward)
-        self._check_entries(a, r)
-        self._count(index, r)
+        first bad entry and nothing is written."""
+        a, index, r = self.check_step(action, reward)
+        self.check_entries(a, r)
+        self.add_counts(index, r)
 
-    def _check_entries(self, a: Tensor, r: Tensor, x: Tensor | None = None) -> None:
+    def check_entries(self, a: Tensor, r: Tensor, x: Tensor | None = None) -> None:
         """Raise (as the fused kernel does) on an arm outside ``[0, K)``, a non-finite reward or one outside
         ``reward_bounds`` (and, given contexts ``x``, a non-finite context): one ``aminmax`` over the arms, one over
         the rewards (and ``max |x|``), read in one transfer."""
@@ -202,9 +192,9 @@ class BanditAgent(TensorDictModuleBase):
             and math.isfinite(r_hi)
         if entries_ok and math.isfinite(x_max):
             return
-        raise self._entry_error(a, r) if not entries_ok else self._context_error(x)
+        raise self._entry_error(a, r) if not entries_ok else self.context_error(x)
 
-    def _context_error(self, x: Tensor) -> ValueError:
+    def context_error(self, x: Tensor) -> ValueError:
         """The error for the first non-finite entry of contexts ``x [*B, d]`` or ``[*B, T, d]``."""
         b, d = tuple(self.batch_size), x.shape[-1]
         flat = x.reshape(-1)
@@ -220,7 +210,7 @@ class BanditAgent(TensorDictModuleBase):
                           f"(key {self._keys.observation!r})")
 
     def _entry_error(self, a: Tensor, r: Tensor) -> ValueError:
-        """The error for the first bad (arm, reward) entry, worded as ``count_kernels.observe_counts`` words it."""
+        """The error for the first bad (arm, reward) entry, worded as ``fused.observe_counts`` words it."""
         k, b = self.num_arms, tuple(self.batch_size)
         lo, hi = self.reward_bounds if self.reward_bounds is not None else (-math.inf, math.inf)
         r = r.reshape(a.shape)
@@ -238,26 +228,17 @@ class BanditAgent(TensorDictModuleBase):
                 return ValueError(f"action {arm} at {where} is not an arm index in [0, {k})")
         if self.reward_bounds is not None and math.isfinite(value):
             return ValueError(f"reward {value} at {where} lies outside [{lo}, {hi}], which this agent needs"
-                              f"{self._bounds_hint}")
+                              f"{self.bounds_hint}")
         return ValueError(f"reward {value} at {where} is not finite: check the environment's reward")
 
-    def _observe_fused(self, action: Tensor, reward: Tensor) -> bool:
-        """One step ``[*B]`` through ``count_kernels.observe_counts``; False (nothing done) where it does not apply."""
-        b = self.batch_size
-        if action.shape != b or reward.shape != b or not count_kernels.observe_counts(
-                self._buffers["counts"], self._buffers["sums"], action, reward, self.reward_bounds, self._index,
-                self._bounds_hint):
-            return False
-        self.__dict__["plays"] += 1
-        return True
-
-    def _count(self, index: Tensor, r: Tensor) -> None:
+    def add_counts(self, index: Tensor, r: Tensor) -> None:
+        """``n_a += 1``, ``S_a += r`` at ``index`` (from ``check_step``); ``plays`` grows by the steps added."""
         ones = self._ones
         if ones.shape != r.shape or ones.dtype != r.dtype or ones.device != r.device:
             self._ones = ones = torch.ones_like(r)
-        self._buffers["counts"].scatter_add_(-1, index, ones)
-        self._buffers["sums"].scatter_add_(-1, index, r)
-        self.__dict__["plays"] += index.shape[-1]  # not Module.__setattr__ (~20 us with its checks)
+        self.counts.scatter_add_(-1, index, ones)
+        self.sums.scatter_add_(-1, index, r)
+        self.plays += index.shape[-1]
 
     def get_extra_state(self) -> dict:
         return {"plays": self.plays}
@@ -294,63 +275,3 @@ class BanditAgent(TensorDictModuleBase):
         return self
 
 
-class EpsilonGreedy(BanditAgent):
-    """Epsilon-greedy (Sutton & Barto 2018, sec. 2.2-2.3): with probability ``epsilon`` a uniformly random arm, else
-    ``argmax_a Q_a`` with ``Q_a = S_a / n_a`` and ``Q_a = initial_value`` for arms never pulled (optimistic if large).
-    Ties default to random, so the greedy choice among equal estimates is not always arm 0."""
-
-    default_ties = "random"
-
-    def __init__(self, num_arms: int, batch_size: Sequence[int] = (), *, epsilon: float = 0.1,
-                 initial_value: float = 0.0, **kwargs):
-        if not 0 <= epsilon <= 1:
-            raise ValueError(f"epsilon must lie in [0, 1]; got {epsilon}")
-        super().__init__(num_arms, batch_size, **kwargs)
-        self.epsilon, self.initial_value = float(epsilon), float(initial_value)
-
-    def scores(self, context: Tensor | None = None) -> Tensor:
-        return torch.where(self.counts > 0, self.means, self.initial_value)
-
-    def select(self, context: Tensor | None = None) -> Tensor:
-        greedy = self.argmax(self.scores())
-        if self.epsilon == 0:
-            return greedy
-        g = self.generator
-        explore = torch.rand(self.batch_size, generator=g, device=self.device) < self.epsilon
-        uniform = torch.randint(self.num_arms, self.batch_size, generator=g, device=self.device)
-        return torch.where(explore, uniform, greedy)
-
-
-class UCB1(BanditAgent):
-    """UCB1 (Auer, Cesa-Bianchi & Fischer 2002, "Finite-time analysis of the multiarmed bandit problem", Fig. 1).
-
-    Play each arm once (in index order: unplayed arms score ``+inf`` and ``ties="first"``), then
-    ``a_t = argmax_a  S_a / n_a + c sqrt(2 ln t / n_a)`` with ``t = sum_a n_a`` the plays so far. With ``c = 1`` and
-    rewards in [0, 1], Theorem 1 bounds the expected regret by ``sum_{a: Delta_a > 0} 8 ln T / Delta_a
-    + (1 + pi^2 / 3) sum_a Delta_a``. ``c`` is mabwiser's ``alpha``.
-    """
-
-    def __init__(self, num_arms: int, batch_size: Sequence[int] = (), *, c: float = 1.0, **kwargs):
-        if not c > 0:
-            raise ValueError(f"c must be > 0 (c = 0 is greedy: use EpsilonGreedy(epsilon=0)); got {c}")
-        super().__init__(num_arms, batch_size, **kwargs)
-        self.c = float(c)
-        if self.fused and self.ties == "first":  # ties="random" keeps the tensor choice (observe is fused)
-            self._index = count_kernels.UCBIndex(self.counts.dtype)
-
-    def _width(self) -> float:
-        # t >= 2 inside the log only matters while some arm is unplayed, where n_a = 0 scores +inf anyway.
-        return self.c * math.sqrt(2.0 * math.log(max(self.plays, 2)))
-
-    def scores(self, context: Tensor | None = None) -> Tensor:
-        counts, sums = self._buffers["counts"], self._buffers["sums"]
-        return (sums / counts.clamp_min(1)).add_(counts.rsqrt(), alpha=self._width())  # +inf where n_a = 0
-
-    def select(self, context: Tensor | None = None) -> Tensor:
-        counts, sums = self._buffers["counts"], self._buffers["sums"]
-        if self._index is not None:
-            chosen = self._index.select(counts, sums, self._width())
-            if chosen is not None:
-                return chosen
-        # argmax_a S_a/n_a + w n_a^(-1/2) = argmax_a n_a^(-1/2) + (S_a/n_a) / w for w > 0: one fused op fewer.
-        return self.argmax(torch.addcdiv(counts.rsqrt(), sums, counts.clamp_min(1), value=1.0 / self._width()))

@@ -1,32 +1,6 @@
-"""Fused CPU kernels for the count-based bandit agents (``BanditAgent(fused=True)``): the observe update and UCB1's
-choice, each one C++ call over the batch instead of several small tensor ops (built on first use, see ``_native``).
-
-* ``observe_counts``: ``n[i, a_i] += 1``, ``S[i, a_i] += r_i`` for every instance ``i``, after checking every entry:
-  an arm index outside ``[0, K)``, a non-finite reward, or (``bounds=(lo, hi)``) a reward outside ``[lo, hi]`` raises
-  a ``ValueError`` that names the instance, and nothing is written. The tensor path (``BanditAgent.observe``) makes the
-  same checks with the same messages before its two ``scatter_add_``.
-* ``UCBIndex.argmax``: UCB1's choice (Auer et al. 2002) ``argmax_a S_a / n_a + w / sqrt(n_a)`` per instance with
-  ``w = c sqrt(2 ln t)``, the lowest unplayed arm first, the lowest index among exact ties. The two halves of the
-  index, ``S_a / n_a`` and ``1 / sqrt(n_a)``, live in a table beside the buffers that ``observe_counts`` updates for
-  the chosen arms only, so a choice is one multiply-add and compare per arm (one SIMD lane per instance).
-
-Arithmetic is IEEE-exact in the buffers' dtype (no ``-ffast-math``, no FMA contraction). The tensor path of
-``UCB1.select`` maximises the same index divided by ``w``; the two give the same arm except where two different
-arms' indices agree to the last bits of the dtype (never seen in float64).
-"""
-
-from __future__ import annotations
-
-import math
-
-import torch
-from torch import Tensor
-
-from .._native import LazyExtension, arm_index_error, native_available
-
-__all__ = ["UCBIndex", "load", "native_available", "observe_counts"]
-
-_SOURCE = r"""
+// The bandit agents' fused count kernels (modules/bandits/fused.py): observe_counts (the one-step update of every
+// instance, after checking every entry) and ucb_select (UCB1's choice), built on first use by
+// rlblocks._native.LazyExtension.
 #include <torch/extension.h>
 #include <cmath>
 #include <cstdint>
@@ -173,63 +147,3 @@ torch::Tensor ucb_select(torch::Tensor counts, torch::Tensor sums, torch::Tensor
   });
   return out;
 }
-"""
-
-# No -ffast-math: the checks need NaN and inf, and the index IEEE-exact arithmetic (-ffp-contract=off: no FMA, so
-# every lane rounds alike). -fno-math-errno only lets sqrt be one instruction (errno is never read).
-_FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-ffp-contract=off", "-fopenmp-simd"]
-_kernels = LazyExtension("rlblocks_count_kernels", _SOURCE, ["observe_counts", "ucb_select"], _FLAGS,
-                         what="a bandit agent with fused=True", fallback="build it with fused=False otherwise")
-
-
-def load() -> None:
-    """Build (or load from torch's extension cache) the kernels now; raises when they cannot be built here."""
-    _kernels()
-
-
-class UCBIndex:
-    """The two halves of the UCB index, ``m_a = S_a / max(n_a, 1)`` and ``q_a = 1 / sqrt(n_a)`` (``+inf`` for
-    unplayed arms), kept arm-major ``[2, K, N]`` beside an agent's ``counts``/``sums``: ``observe_counts`` updates
-    only the chosen arms' entries, so a choice ``argmax_a m_a + w q_a`` costs one multiply-add and compare per arm,
-    no division or square root. ``stamp`` holds the buffers' versions and storages when the table last mirrored them;
-    when they changed by any other means (``reset``, ``load_state_dict``, the tensor path, ``.to()``), the next
-    ``select`` rebuilds the table."""
-
-    def __init__(self, dtype: torch.dtype = torch.float32) -> None:
-        self.table = torch.empty(0, dtype=dtype)
-        self.stamp = torch.full((4,), -1, dtype=torch.int64)
-
-    def select(self, counts: Tensor, sums: Tensor, width: float) -> Tensor | None:
-        """``argmax_a S_a / n_a + width / sqrt(n_a)`` ``[*B]`` (int64) for buffers ``[*B, K]``: unplayed arms first,
-        the lowest index among exact ties, in the buffers' dtype; None where the kernel does not apply (a device
-        other than CPU, another dtype, a non-contiguous buffer)."""
-        if self.table.dtype != counts.dtype:
-            self.table = torch.empty(0, dtype=counts.dtype)
-        return _kernels().ucb_select(counts, sums, self.table, self.stamp, width)
-
-
-def observe_counts(counts: Tensor, sums: Tensor, action: Tensor, reward: Tensor,
-                   bounds: tuple[float, float] | None = None, index: UCBIndex | None = None,
-                   hint: str = "") -> bool:
-    """``counts[..., a] += 1``, ``sums[..., a] += reward`` in place for one step, ``action, reward`` with one entry
-    per instance of the buffers ``[*B, K]``, and the chosen arms' entries of ``index`` when it mirrors the buffers.
-    Returns False, doing nothing, where the kernel does not apply (see ``UCBIndex.select``; or not one step). Raises
-    ``ValueError`` (and writes nothing) on an arm outside ``[0, K)``, a non-finite reward, or a reward outside
-    ``bounds`` (``hint`` is appended to that message)."""
-    lo, hi = bounds if bounds is not None else (0.0, 0.0)
-    table, stamp = (index.table, index.stamp) if index is not None else (None, None)
-    kernel = _kernels().observe_counts
-    bad = kernel(counts, sums, action, reward, bounds is not None, lo, hi, table, stamp)
-    if bad == -2 and action.numel() == reward.numel() == counts.numel() // counts.shape[-1] and \
-            action.device == reward.device == counts.device:  # another dtype or layout: convert, and try again
-        action, reward = action.long().contiguous(), reward.to(counts.dtype).contiguous()
-        bad = kernel(counts, sums, action, reward, bounds is not None, lo, hi, table, stamp)
-    if bad >= 0:
-        k, (arm, value) = counts.shape[-1], (int(action.reshape(-1)[bad]), float(reward.reshape(-1)[bad]))
-        if not 0 <= arm < k:
-            raise arm_index_error(action, bad, k, counts.shape[:-1])
-        where = f"instance {bad} (flat index into batch_size {tuple(counts.shape[:-1])})"
-        if bounds is not None and math.isfinite(value):
-            raise ValueError(f"reward {value} at {where} lies outside [{lo}, {hi}], which this agent needs{hint}")
-        raise ValueError(f"reward {value} at {where} is not finite: check the environment's reward")
-    return bad == -1

@@ -5,11 +5,11 @@ import math
 import pytest
 import torch
 
-from rlblocks.collectors.bandit_loop import run_bandit
+from rlblocks.collectors.bandits import run_bandit
 from rlblocks.envs.bandits import BanditEnv, ContextualBanditEnv
 from rlblocks.modules.bandits import UCB1, BanditAgent, EpsilonGreedy
-from rlblocks.modules.linucb import LinUCB
-from rlblocks.modules.thompson import ThompsonSampling
+from rlblocks.modules.bandits.linucb import LinUCB
+from rlblocks.modules.bandits.thompson import ThompsonSampling
 
 
 class UniformContextual(BanditAgent):

@@ -1,5 +1,5 @@
 """Thompson sampling for Bernoulli (Beta prior) and Gaussian (Normal prior, known noise) bandits, batched, with exact
-Gamma / Beta samplers that take a ``torch.Generator``."""
+Gamma / Beta samplers that take a ``torch.Generator``; the agent conventions are ``agent.py``'s."""
 
 from __future__ import annotations
 
@@ -8,8 +8,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from .bandits import BanditAgent
-from .thompson_kernel import thompson_argmax
+from .agent import BanditAgent
 
 __all__ = ["ThompsonSampling", "sample_gamma", "sample_beta"]
 
@@ -139,61 +138,54 @@ class ThompsonSampling(BanditAgent):
       ``N(S_a/(n_a+1), 1/(n_a+1))``.
 
     Samples are continuous, so ties have probability zero (``ties="first"``). Beta draws use ``sample_beta`` with
-    ``method=sampler``: ``"cheng"`` (default, about 2.2 uniforms per arm and instance) or ``"gamma"`` (about 4.1),
-    or ``sampler="fused"``: Cheng's BB and the argmax in one C++ kernel (``thompson_kernel.thompson_argmax``, built on
-    first use; CPU, float32, needs ``alpha, beta >= 1``; on other devices, and for ``prior="gaussian"``, the tensor
-    samplers run instead; about 5x faster per step on one thread). All three are exact, with different random
-    streams. ``fused`` (default: ``sampler == "fused"``) runs the one-step ``observe`` as a C++ kernel too
-    (``BanditAgent``), which checks the [0, 1] bound of ``prior="beta"`` without a sync.
+    ``method=sampler``: ``"cheng"`` (default, about 2.2 uniforms per arm and instance) or ``"gamma"`` (about 4.1).
+    ``sampler="fused"`` or ``fused=True`` build ``fused.FusedThompsonSampling`` instead: Cheng's BB and the argmax
+    in one C++ kernel (``sampler="fused"``; CPU, float32, needs ``alpha, beta >= 1``; about 5x faster per step on
+    one thread), and (``fused``, default: ``sampler == "fused"``) the one-step ``observe`` as a C++ kernel. All
+    samplers are exact, with different random streams.
     """
+
+    def __new__(cls, *args, sampler: str = "cheng", fused: bool | None = None, **kwargs):
+        return super().__new__(cls, *args, fused=bool(fused) or sampler == "fused", **kwargs)
+
+    @classmethod
+    def fused_variant(cls) -> type:
+        if cls is not ThompsonSampling:  # a subclass would lose its own code in FusedThompsonSampling
+            return super().fused_variant()
+        from .fused import FusedThompsonSampling
+
+        return FusedThompsonSampling
 
     def __init__(self, num_arms: int, batch_size: Sequence[int] = (), *, prior: str = "beta", alpha: float = 1.0,
                  beta: float = 1.0, prior_mean: float = 0.0, prior_std: float = 1.0, noise_std: float = 1.0,
-                 sampler: str = "cheng", fused: bool | None = None, **kwargs):
+                 sampler: str = "cheng", **kwargs):
         if prior not in ("beta", "gaussian"):
             raise ValueError(f"prior must be 'beta' (Bernoulli rewards) or 'gaussian'; got {prior!r}")
-        if sampler not in ("cheng", "gamma", "fused"):
+        if sampler not in ("cheng", "gamma"):
             raise ValueError(f"sampler must be 'cheng', 'gamma' (see sample_beta) or 'fused'; got {sampler!r}")
-        if sampler == "fused" and prior == "beta" and not (alpha >= 1 and beta >= 1):
-            raise ValueError(f"sampler='fused' (Cheng's BB) needs alpha, beta >= 1; got alpha={alpha}, beta={beta}: "
-                             "use sampler='cheng'")
         if not (alpha > 0 and beta > 0 and prior_std > 0 and noise_std > 0):
             raise ValueError("alpha, beta, prior_std and noise_std must be > 0")
-        super().__init__(num_arms, batch_size, fused=sampler == "fused" if fused is None else fused, **kwargs)
+        super().__init__(num_arms, batch_size, **kwargs)
         self.prior, self.alpha, self.beta, self.sampler = prior, float(alpha), float(beta), sampler
         self.reward_bounds = (0.0, 1.0) if prior == "beta" else None
         self.prior_mean, self.prior_std, self.noise_std = float(prior_mean), float(prior_std), float(noise_std)
 
-    _bounds_hint = " (prior='beta'): use prior='gaussian' for unbounded rewards"
+    bounds_hint = " (prior='beta'): use prior='gaussian' for unbounded rewards"
 
     def posterior(self) -> tuple[Tensor, Tensor]:
         """``(alpha_a, beta_a)`` for ``prior="beta"``, ``(m_a, 1/sqrt(tau_a))`` for ``"gaussian"``, each ``[*B, K]``."""
-        counts, sums = self._buffers["counts"], self._buffers["sums"]
         if self.prior == "beta":
-            return sums + self.alpha, torch.sub(counts, sums).add_(self.beta)
-        tau = 1.0 / self.prior_std**2 + counts / self.noise_std**2
-        mean = (self.prior_mean / self.prior_std**2 + sums / self.noise_std**2) / tau
+            return self.sums + self.alpha, torch.sub(self.counts, self.sums).add_(self.beta)
+        tau = 1.0 / self.prior_std**2 + self.counts / self.noise_std**2
+        mean = (self.prior_mean / self.prior_std**2 + self.sums / self.noise_std**2) / tau
         return mean, tau.rsqrt()
 
-    def _fused_draw(self) -> tuple[Tensor, Tensor] | None:
-        """``(theta [*B, K], argmax [*B])`` from the fused kernel (posterior formed inside it), or None where the
-        kernel does not apply (another sampler or prior, a non-CPU device)."""
-        if self.sampler != "fused" or self.prior != "beta":
-            return None
-        counts, sums = self._buffers["counts"], self._buffers["sums"]
-        if counts.device.type != "cpu":
-            return None
-        return thompson_argmax(counts, sums, self.alpha, self.beta, self.generator)
-
-    def select(self, context: Tensor | None = None) -> Tensor:
-        drawn = self._fused_draw()
-        return super().select(context) if drawn is None else drawn[1]
-
-    def scores(self, context: Tensor | None = None) -> Tensor:
-        drawn = self._fused_draw()
-        if drawn is not None:
-            return drawn[0].to(self._buffers["counts"].dtype)
+    def draw(self, method: str = "cheng") -> Tensor:
+        """``theta [*B, K]`` drawn from the posterior (Beta draws by ``sample_beta(method=method)``)."""
         p, q = self.posterior()
         if self.prior == "beta":
-            return sample_beta(p, q, self.generator, method="cheng" if self.sampler == "fused" else self.sampler)
+            return sample_beta(p, q, self.generator, method=method)
         return p + q * torch.randn(p.shape, generator=self.generator, device=p.device, dtype=p.dtype)
+
+    def scores(self, context: Tensor | None = None) -> Tensor:
+        return self.draw(self.sampler)

@@ -10,8 +10,8 @@ from tensordict import TensorDict
 
 from rlblocks._native import native_available
 from rlblocks.modules.bandits import UCB1, EpsilonGreedy
-from rlblocks.modules.linucb import LinUCB, sherman_morrison
-from rlblocks.modules.thompson import ThompsonSampling, sample_beta, sample_gamma
+from rlblocks.modules.bandits.linucb import LinUCB, sherman_morrison
+from rlblocks.modules.bandits.thompson import ThompsonSampling, sample_beta, sample_gamma
 
 
 @pytest.fixture(autouse=True)
@@ -306,7 +306,7 @@ def test_linucb_reuses_the_scored_products_exactly():
 @pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None, reason="torch.compile needs a C++ "
                     "compiler on CPU")
 def test_linucb_compiled_equals_eager():
-    from rlblocks.collectors.bandit_loop import run_bandit
+    from rlblocks.collectors.bandits import run_bandit
     from rlblocks.envs.bandits import ContextualBanditEnv
 
     out = {}

@@ -1,28 +1,6 @@
-"""Fused CPU kernels for the bandit envs with ``fused=True``, built on first use (see ``rlblocks._native``):
-
-* ``bernoulli_pull`` (``BanditEnv``): one pull of every instance in one C++ call (the arm check, ``mu_{a_i}``, the
-  reward);
-* ``contextual_pull`` (``ContextualBanditEnv``): ``mu_a = x^T theta_a`` for every arm, the reward
-  ``mu_{a_i} + sigma z``, ``mu*`` and the next context, in one call; normals by Box-Muller (Box & Muller 1958) in
-  double from the same kind of stream, vectorised with glibc's vector ``log`` / ``sin`` / ``cos``.
-
-Uniforms come from SplitMix64 (Steele, Lea & Flood 2014, "Fast splittable pseudorandom number generators"; it
-passes TestU01's BigCrush) at a counter: the ``j``-th number of the stream is ``z_j = mix64(key + j * 0x9E3779B97F4A
-7C15)``, and ``u_j = (z_j >> 11) 2^-53`` is uniform on the 2^53 multiples of ``2^-53`` in ``[0, 1)``, so
-``P(r = 1) = P(u < mu) = ceil(mu 2^53) / 2^53``. A call for ``N`` instances uses numbers ``counter .. counter + N - 1``
-and the caller advances its counter by ``N``: the stream is a pure function of ``(key, counter)``, so a seeded env
-replays exactly. The tensor path (``torch.rand`` on the env's generator) draws another stream of the same law.
-"""
-
-from __future__ import annotations
-
-from torch import Tensor
-
-from .._native import SPLITMIX64, LazyExtension, arm_index_error
-
-__all__ = ["bernoulli_pull", "contextual_pull", "load"]
-
-_SOURCE = SPLITMIX64 + r"""
+// The bandit envs' fused pulls (envs/bandits/fused.py; conventions and the stream in its docstring), built on first
+// use by rlblocks._native.LazyExtension: bernoulli_pull (BanditEnv) and contextual_pull (ContextualBanditEnv).
+#include "splitmix64.h"
 
 template <typename T>
 static void pull_rows(const T* m, const int64_t* a, T* r, T* c, int64_t rows, int64_t k, uint64_t base) {
@@ -151,43 +129,3 @@ std::vector<torch::Tensor> contextual_pull(torch::Tensor theta_t, torch::Tensor 
   });
   return {reward, chosen, optimal, next, next_t};
 }
-"""
-
-# -ffast-math lets gcc call glibc's vector log / sin / cos (libmvec) in the Box-Muller loop; every input there is
-# finite (u1 in (0, 1)), and the Bernoulli comparison is exact either way.
-_FLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp-simd"]
-_kernels = LazyExtension("rlblocks_bandit_env", _SOURCE, ["bernoulli_pull", "contextual_pull"], _FLAGS, ["-lmvec"],
-                         what="a bandit env with fused=True", fallback="build it with fused=False otherwise")
-
-
-def load() -> None:
-    """Build (or load from torch's extension cache) the kernel now; raises when it cannot be built here."""
-    _kernels()
-
-
-def bernoulli_pull(means: Tensor, action: Tensor, key: int, counter: int) -> tuple[Tensor, Tensor] | None:
-    """``(reward, mu_a)`` ``[*B]`` for ``means [*B, K]`` (CPU, float32/float64, contiguous) and ``action [*B]``
-    (int64, contiguous), from numbers ``counter .. counter + N - 1`` of the stream ``key``; None where the kernel
-    does not apply. An arm outside ``[0, K)`` raises ``ValueError`` and draws nothing."""
-    out = _kernels().bernoulli_pull(means, action, key, counter)
-    if len(out) == 2:
-        return out[0], out[1]
-    if out:
-        raise arm_index_error(action, int(out[0]), means.shape[-1], means.shape[:-1])
-    return None
-
-
-def contextual_pull(theta_t: Tensor, context_t: Tensor, action: Tensor, noise_std: float, sphere: bool, key: int,
-                    counter: int) -> tuple[Tensor, ...] | None:
-    """``(reward, mu_a, mu*, next context [N, d], its transpose [d, N])`` ``[N]`` for ``theta_t [K, d, N]`` (theta
-    arm-major), the context's transpose ``context_t [d, N]`` and ``action [N]`` (CPU, float32/float64, contiguous):
-    ``mu_a = x^T theta_a``, ``reward = mu_a + noise_std z_0`` and the next context ``z / ||z||`` (``sphere``) or
-    ``z / sqrt(d)``, from the normals of pairs ``counter ..`` of the stream ``key`` (the caller advances its counter
-    by ``ceil(N (d + 1) / 2)``); None where the kernel does not apply. An arm outside ``[0, K)`` raises
-    ``ValueError`` and draws nothing."""
-    out = _kernels().contextual_pull(theta_t, context_t, action, noise_std, sphere, key, counter)
-    if len(out) == 5:
-        return tuple(out)
-    if out:
-        raise arm_index_error(action, int(out[0]), theta_t.shape[0], action.shape)
-    return None

@@ -7,12 +7,12 @@ import copy
 import pytest
 import torch
 
-from rlblocks.collectors.bandit_loop import run_bandit
+from rlblocks.collectors.bandits import run_bandit
 from rlblocks.envs.bandits import BanditEnv
-from rlblocks.modules import count_kernels
 from rlblocks.modules.bandits import UCB1, EpsilonGreedy
-from rlblocks.modules.linucb import LinUCB
-from rlblocks.modules.thompson import ThompsonSampling
+from rlblocks.modules.bandits import fused as count_kernels
+from rlblocks.modules.bandits.linucb import LinUCB
+from rlblocks.modules.bandits.thompson import ThompsonSampling
 
 pytestmark = pytest.mark.skipif(not count_kernels.native_available(), reason="needs Linux, a C++ compiler and ninja")
 

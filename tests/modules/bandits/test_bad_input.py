@@ -9,8 +9,8 @@ from tensordict import TensorDict
 
 from rlblocks._native import native_available
 from rlblocks.modules.bandits import UCB1, EpsilonGreedy
-from rlblocks.modules.linucb import LinUCB
-from rlblocks.modules.thompson import ThompsonSampling
+from rlblocks.modules.bandits.linucb import LinUCB
+from rlblocks.modules.bandits.thompson import ThompsonSampling
 
 NAN, INF = float("nan"), float("inf")
 AGENTS = {
