@@ -1,4 +1,5 @@
-"""rlblocks.modules (components land here issue by issue; see README)."""
+"""rlblocks.modules: policies and networks (tabular policies, the collection-time Gaussian sampler), exploration
+bonuses (counts, hashed counts, RND), bandit agents, and LQR / iLQR controllers as TorchRL policies."""
 
 from .bandits import (
     UCB1,
