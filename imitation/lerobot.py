@@ -14,6 +14,10 @@ Datasets larger than memory, and temporal windows as ``LeRobotDataset(delta_time
                       delta_timestamps={"observation.state": [-0.1, 0.0], "action": [0.0, 0.1, 0.2]})
     batch = rb.sample()  # batch["action"]: [256, 3, A], batch["action_is_pad"]: [256, 3]
 
+Image features (lerobot's ``dtype: "image"``: PNG files inside the parquet) read as video features do, decoded on
+sampling to ``float32 [C, H, W]`` in [0, 1]; ``LeRobotWriter(root, fps=..., features={"observation.image":
+{"dtype": "image"}})`` writes them so (default: h264 video).
+
 The pieces live in ``lerobot_format`` (format facts, metadata, statistics), ``lerobot_read``, ``lerobot_memmap``
 (the memory-mapped cache), ``lerobot_windows`` (delta_timestamps), ``lerobot_write``, ``lerobot_record`` and
 ``lerobot_video`` (PyAV decoding and encoding).
@@ -37,7 +41,7 @@ from .lerobot_format import (
     stats_path,
     stats_quantile_aggregation,
 )
-from .lerobot_read import LeRobotMeta, LeRobotReplayBuffer, load_lerobot, resolve_root
+from .lerobot_read import LeRobotImages, LeRobotMeta, LeRobotReplayBuffer, load_lerobot, resolve_root
 from .lerobot_record import record, split_episodes, write_lerobot
 from .lerobot_video import LeRobotFrames, decode_frames
 from .lerobot_windows import LeRobotWindows, delta_indices
@@ -47,6 +51,7 @@ __all__ = [
     "QUANTILE_AGGREGATIONS",
     "LeRobotFormatError",
     "LeRobotFrames",
+    "LeRobotImages",
     "LeRobotMeta",
     "LeRobotReplayBuffer",
     "LeRobotWindows",

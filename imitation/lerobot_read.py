@@ -10,7 +10,9 @@ Layout of the stored TensorDict (one row per frame, TorchRL's ``("next", key)`` 
   ``("next", "done")`` is their union; root ``done``/``terminated``/``truncated`` are False as in collector data;
 - ``episode``, ``frame``, ``timestamp``, ``dataset_index`` (LeRobot's ``index``: the buffer writes its own
   ``"index"`` on sampling) and ``task_index``; the sampling transform adds the ``task`` string;
-- video features as frame references, decoded on sampling (see :mod:`rlblocks.imitation.lerobot_video`).
+- video features as frame references, decoded on sampling (see :mod:`rlblocks.imitation.lerobot_video`);
+- image features (PNG files inside the parquet, lerobot's ``dtype: "image"``) as row references, decoded on sampling
+  by :class:`LeRobotImages` to what a video feature gives: ``float32 [C, H, W]`` in [0, 1].
 
 ``storage="memory"`` holds this TensorDict in RAM; ``storage="memmap"`` holds the same one in a memory-mapped cache
 (:mod:`rlblocks.imitation.lerobot_memmap`) built by decoding the data files a piece of whole episodes at a time,
@@ -32,9 +34,10 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers import SliceSampler
+from torchrl.envs import Transform
 from tqdm.auto import tqdm
 
 from . import lerobot_memmap
@@ -43,7 +46,10 @@ from .lerobot_format import (
     V30,
     LeRobotFormatError,
     check_finished,
+    check_image_column,
+    decode_png,
     feature_to_key,
+    image_hwc,
     parquet_error,
     read_episodes,
     read_info,
@@ -104,6 +110,66 @@ class LeRobotReplayBuffer(TensorDictReplayBuffer):
         self.meta = meta
 
 
+#: Where the reader stores image features' row references (``(IMAGE_REF, *key)``), replaced by pixels on sampling.
+IMAGE_REF = "image_ref"
+
+
+class LeRobotImages(Transform):
+    """Replay-buffer transform decoding the image features (PNG) of a sampled batch with Pillow.
+
+    Each ``(IMAGE_REF, *key)`` row reference (and its ``("next", ...)`` one) becomes ``float32 [*batch, C, H, W]`` in
+    [0, 1] at ``key``: the layout and range of a video feature, so a policy cannot tell the two apart. A corrupt
+    image raises :class:`LeRobotFormatError` naming the data file, the feature, the episode and the frame.
+
+    Args:
+        images: LeRobot name -> ``{"key", "hwc", "data" (the PNG bytes, by row), "files", "file", "episode",
+            "frame"}`` (the row's data file index into ``files``, its episode and frame), as the reader builds it.
+    """
+
+    def __init__(self, images: dict[str, dict]):
+        super().__init__(in_keys=[], out_keys=[])
+        self.images = images
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if IMAGE_REF not in tensordict.keys() and ("next", IMAGE_REF) not in tensordict.keys(include_nested=True):
+            return tensordict
+        tensordict = tensordict.copy()  # never write into a storage handed over as is (rb[:])
+        for name, image in self.images.items():
+            refs = [(*prefix, IMAGE_REF, *image["key"]) for prefix in ((), ("next",))]
+            refs = [ref for ref in refs if ref in tensordict.keys(include_nested=True)]
+            if not refs:
+                continue
+            rows = [tensordict.get(ref) for ref in refs]
+            # each distinct row decoded once: a frame's successor is often sampled too (slices)
+            unique, inverse = torch.unique(torch.cat([r.reshape(-1) for r in rows]), return_inverse=True)
+            pixels, at = self.decode(name, unique)[inverse.to(unique.device)], 0
+            for ref, r in zip(refs, rows, strict=True):
+                tensordict.set(ref[:-len(image["key"]) - 1] + image["key"],
+                               pixels[at:at + r.numel()].reshape(*r.shape, *pixels.shape[1:]))
+                at += r.numel()
+        return tensordict.exclude(IMAGE_REF, ("next", IMAGE_REF))
+
+    _call = forward
+
+    def decode(self, name: str, rows: torch.Tensor) -> torch.Tensor:
+        """The frames of feature ``name`` at dataset rows ``rows`` (any shape) as ``float32 [*rows.shape, C, H, W]``."""
+        image = self.images[name]
+        flat = rows.reshape(-1).cpu().numpy()
+        h, w, c = image["hwc"]
+        out = np.empty((len(flat), h, w, c), np.uint8)
+        for i, row in enumerate(flat):
+            try:
+                out[i] = decode_png(image["data"][int(row)].as_py(), image["hwc"])
+            except ValueError as err:
+                raise LeRobotFormatError(
+                    f"{image['files'][image['file'][row]]}: image {name!r} at episode {image['episode'][row]}, frame "
+                    f"{image['frame'][row]}: {err}; the file is corrupt: re-download the dataset or re-record that "
+                    f"episode, or load without it (episodes=[...]) or without {name!r} (exclude=[{name!r}])."
+                ) from err
+        pixels = torch.from_numpy(out).permute(0, 3, 1, 2).float().div_(255.0)
+        return pixels.reshape(*rows.shape, c, h, w).to(rows.device)
+
+
 def load_lerobot(
     source: str | os.PathLike,
     *,
@@ -122,6 +188,8 @@ def load_lerobot(
     cache_dir: str | os.PathLike | None = None,
     delta_timestamps: dict[str, Sequence[float]] | None = None,
     progress: bool = True,
+    video_backend: str = "pyav",
+    prefetch: int | None = None,
 ) -> LeRobotReplayBuffer:
     """Load a LeRobot dataset as a TorchRL replay buffer (layout in the module docstring).
 
@@ -133,7 +201,7 @@ def load_lerobot(
             ``SliceSampler(slice_len=..., traj_key="episode")`` instead of a sampler.
         capacity: storage size, when more frames will be added later (DAgger); default: the dataset size.
         video: decode video features on sampling (needs PyAV); False drops them.
-        exclude: feature names to leave out (e.g. ``image`` or ``string`` features, which are not supported).
+        exclude: feature names to leave out (e.g. ``string`` features, which are not supported).
         next_done_is: ``"terminated"`` (default) or ``"truncated"``: what LeRobot's ``next.done`` column means.
         revision: hub revision, for a repo id.
         device: where the stored tensors live (``storage="memory"`` only).
@@ -147,6 +215,9 @@ def load_lerobot(
             sampled frames hold ``[*batch, T, *shape]`` at the feature's key and ``<key>_is_pad`` masks (see
             :mod:`rlblocks.imitation.lerobot_windows`).
         progress: show a progress bar over the data files when reading takes more than a second.
+        video_backend: ``"pyav"`` (default) or ``"torchcodec"`` (needs the system FFmpeg); decoders stay open per
+            file and process (see :mod:`rlblocks.imitation.lerobot_video`).
+        prefetch: batches sampled ahead in background threads (TorchRL's ``ReplayBuffer(prefetch=...)``).
 
     Raises:
         UnfinishedWriteError: the folder is a LeRobotWriter's unfinished write (it holds ``UNFINISHED_MARKER``).
@@ -180,13 +251,17 @@ def load_lerobot(
                                  "info.json from the original dataset.")
     features = {k: v for k, v in info["features"].items() if k not in exclude and (video or v["dtype"] != "video")}
     for name, feat in features.items():
-        if feat["dtype"] not in _TORCH_DTYPES and feat["dtype"] != "video":
+        if feat["dtype"] not in _TORCH_DTYPES and feat["dtype"] not in ("video", "image"):
             raise NotImplementedError(f"{info_path}: feature {name!r} has dtype {feat['dtype']!r},"
                                       f" which load_lerobot does not read; pass exclude=[{name!r}].")
     videos = [k for k, v in features.items() if v["dtype"] == "video"]
     if videos and not isinstance(info.get("video_path"), str):
         raise LeRobotFormatError(f"{info_path}: video features {videos} but video_path is {info.get('video_path')!r}; "
                                  "restore info.json from the original dataset, or load with video=False.")
+    images = [k for k, v in features.items() if v["dtype"] == "image"]
+    if images and storage == "memmap":
+        raise NotImplementedError(f"{info_path}: image features {images} are not kept in the memmap cache yet; load "
+                                  f"with storage='memory', or leave them out with exclude={images}.")
     windows = _window_keys(delta_timestamps, features, info, key_map) if delta_timestamps is not None else {}
     needed = tuple(f"videos/{n}/{c}" for n in videos for c in ("chunk_index", "file_index", "from_timestamp"))
     all_episodes = read_episodes(root, version, needed if version == V30 else ())
@@ -204,7 +279,7 @@ def load_lerobot(
     columns = {k: v for k, v in features.items() if v["dtype"] != "video"}
     groups = _file_groups(root, info, eps)
     reading = dict(columns=columns, known=np.array(sorted(by_index)), n_tasks=len(meta.tasks), key_map=key_map,
-                   next_done_is=next_done_is, videos=videos, progress=progress)
+                   next_done_is=next_done_is, videos=videos, progress=progress, images={})
     if storage == "memmap":
         store, td = _memmap_frames(meta, groups, cache_dir, reading)
     else:
@@ -217,29 +292,35 @@ def load_lerobot(
             store = TensorStorage(td)
     if slice_len is not None:
         sampler = SliceSampler(slice_len=slice_len, traj_key="episode", strict_length=False)
-    transform = LeRobotFrames(meta.tasks, [feature_to_key(n, key_map) for n in videos], meta.video_files, meta.fps)
-    rb = LeRobotReplayBuffer(meta=meta, storage=store, sampler=sampler, batch_size=batch_size, transform=transform)
+    transform = LeRobotFrames(meta.tasks, [feature_to_key(n, key_map) for n in videos], meta.video_files, meta.fps,
+                              backend=video_backend)
+    rb = LeRobotReplayBuffer(meta=meta, storage=store, sampler=sampler, batch_size=batch_size, transform=transform,
+                             prefetch=prefetch)
+    if reading["images"]:
+        rb.append_transform(LeRobotImages(reading["images"]))
     if isinstance(store, LazyTensorStorage) and not isinstance(store, LazyMemmapStorage):
         rb.extend(td)
     if windows:
         lengths = [int(e["length"]) for e in eps]
         starts = np.cumsum([0, *lengths[:-1]])
         first = td.get("frame")[torch.as_tensor(starts)].tolist()
-        rb.append_transform(LeRobotWindows(td.select(*windows), windows, wanted, lengths, first))
+        # before the decoding: a video window becomes references that LeRobotFrames decodes with the other frames
+        rb.insert_transform(0, LeRobotWindows(td, windows, wanted, lengths, first,
+                                              videos=[feature_to_key(n, key_map) for n in videos]))
     return rb
 
 
 def _window_keys(delta_timestamps: dict, features: dict, info: dict, key_map: dict) -> dict:
-    """TorchRL key -> frame offsets of each windowed feature; a feature that is not loaded, or a video, is refused."""
+    """TorchRL key -> frame offsets of each windowed feature; a feature that is not loaded, or an image, is refused."""
     offsets = delta_indices(delta_timestamps, info["fps"])
     out = {}
     for name, frames in offsets.items():
         if name not in features:
             raise KeyError(f"delta_timestamps names {name!r}, which is not a loaded feature (loaded: "
                            f"{sorted(features)}); fix the name, or remove it from exclude=[...].")
-        if features[name]["dtype"] == "video":
-            raise NotImplementedError(f"delta_timestamps[{name!r}]: windows of video features are not supported "
-                                      "yet; window the other features, or sample slices (slice_len=...).")
+        if features[name]["dtype"] == "image":
+            raise NotImplementedError(f"delta_timestamps[{name!r}]: windows of {features[name]['dtype']} features are "
+                                      "not supported yet; window the other features, or sample slices (slice_len=...).")
         if name == "next.done" and name not in key_map:
             raise ValueError("delta_timestamps['next.done']: next.done is stored as ('next', 'terminated'/"
                              "'truncated'), not at a key of its own; window those with key_map={'next.done': ...}.")
@@ -279,6 +360,9 @@ def _memory_frames(meta: LeRobotMeta, groups: dict[Path, list[dict]], reading: d
     timestamp = table["timestamp"].to_numpy()
     for name in reading["videos"]:
         _add_video_refs(td, meta, name, timestamp, successor, meta.episodes)
+    for name, feature in reading["columns"].items():
+        if feature["dtype"] == "image":
+            reading["images"][name] = _add_image_refs(td, table, row_files, name, feature, meta.key_map, successor)
     return td
 
 
@@ -552,6 +636,8 @@ def _frames_to_tensordict(table, row_files, columns, key_map, next_done_is) -> t
     td = TensorDict({}, batch_size=[n])
     ended = torch.zeros(n, 1, dtype=torch.bool)
     for name, feature in columns.items():
+        if feature["dtype"] == "image":  # row references, added by _add_image_refs
+            continue
         values = torch.from_numpy(np.require(_column(table, name, feature, row_files), requirements=["C", "W"]))
         if name in DEFAULT_COLUMNS:
             td.set(feature_to_key(name, key_map), values.reshape(n))
@@ -612,6 +698,30 @@ def _add_video_refs(td: TensorDict, meta: LeRobotMeta, name: str, timestamp: np.
     ref = TensorDict({"file": file, "time": time}, batch_size=[len(file)])
     td.set((VIDEO_REF, *key), ref)
     td.set(("next", VIDEO_REF, *key), ref[successor])
+
+
+def _add_image_refs(td: TensorDict, table: pa.Table, row_files: np.ndarray, name: str, feature: dict, key_map: dict,
+                    successor: torch.Tensor) -> dict:
+    """Store row references of an image feature (frames and successors); returns what :class:`LeRobotImages` needs.
+
+    The PNG headers are checked here (signature, width, height: vectorised); the pixels when a batch decodes them.
+    """
+    hwc = image_hwc(feature["shape"])
+    data, row, why = check_image_column(table[name], hwc)
+    episode, frame = table["episode_index"].to_numpy(), table["frame_index"].to_numpy()
+    if row is not None:
+        raise LeRobotFormatError(f"{row_files[row]}: image {name!r} at episode {episode[row]}, frame {frame[row]} "
+                                 f"{why}; the file is corrupt or not written by lerobot: re-download the dataset or "
+                                 f"re-record that episode, or load without it (episodes=[...]) or without {name!r} "
+                                 f"(exclude=[{name!r}]).")
+    key = feature_to_key(name, key_map)
+    key = key if isinstance(key, tuple) else (key,)
+    rows = torch.arange(len(table))
+    td.set((IMAGE_REF, *key), rows)
+    td.set(("next", IMAGE_REF, *key), rows[successor])
+    files, file_id = np.unique(row_files.astype(str), return_inverse=True)
+    return {"key": key, "hwc": hwc, "data": data, "files": files.tolist(), "file": file_id.astype(np.int32),
+            "episode": episode, "frame": frame}
 
 
 def _mp4_problem(path: Path) -> str | None:

@@ -6,7 +6,11 @@ fields and order, default features ``timestamp``/``frame_index``/``episode_index
 ``fixed_size_list``; the ``huggingface`` schema metadata that the ``datasets`` library reads),
 ``meta/episodes/chunk-000/file-000.parquet`` (episode rows with ``stats/<feature>/<stat>`` columns),
 ``meta/tasks.parquet`` (task strings as the pandas index) and ``meta/stats.json``. Video features (3-D
-pixel tensors) go to h264 mp4 files through PyAV. Statistics are exact per episode (see ``episode_stats``).
+pixel tensors) go to h264 mp4 files through PyAV; with ``features={name: {"dtype": "image"}}`` they are stored
+as lerobot stores ``image`` features instead: lossless PNG files (Pillow) in the parquet, a ``struct<bytes: binary,
+path: string>`` column with ``{"_type": "Image"}`` in the ``huggingface`` metadata. Statistics are exact per episode
+(see ``episode_stats``); those of video and image features per channel over the episode's frames (up to 100, evenly
+spaced) in [0, 1].
 
 Durability. While it writes, the dataset root holds :data:`UNFINISHED_MARKER`, a JSON-lines journal: a header line
 (fps, features, key map, file sizes) and one line per finished episode (its meta/episodes row), appended and fsynced
@@ -39,12 +43,16 @@ from tensordict import TensorDictBase
 from .lerobot_format import (
     DATA_PATH_V30,
     EPISODES_PATH_V30,
+    IMAGE_HF_FEATURE,
+    IMAGE_TYPE,
     UNFINISHED_MARKER,
     V30,
     VIDEO_PATH_V30,
     LeRobotFormatError,
     aggregate_stats,
+    encode_png,
     episode_stats,
+    pixel_stats,
     read_info,
     read_tasks,
 )
@@ -104,6 +112,12 @@ def _is_video(values: torch.Tensor) -> bool:
     return values.ndim == 4 and (values.shape[-1] == 3 or values.shape[1] == 3)
 
 
+def _frame_stats(frames: np.ndarray) -> dict:
+    """Per-channel statistics of ``uint8 [T, H, W, C]`` frames in [0, 1], over up to 100 evenly spaced frames."""
+    pick = np.round(np.linspace(0, len(frames) - 1, min(len(frames), 100))).astype(int)
+    return pixel_stats(frames[pick].transpose(0, 3, 1, 2))
+
+
 def _to_hwc_uint8(values: torch.Tensor) -> np.ndarray:
     if values.shape[-1] != 3:
         values = values.permute(0, 2, 3, 1)
@@ -124,7 +138,9 @@ class LeRobotWriter:
         root: the dataset folder to create.
         fps: frames per second of the recording (sets ``timestamp``).
         key_map: LeRobot name -> TorchRL key; default :func:`default_key_map` of the first episode.
-        features: per-feature overrides of the inferred info.json entries (e.g. ``{"action": {"names": [...]}}``).
+        features: per-feature overrides of the inferred info.json entries (e.g. ``{"action": {"names": [...]}}``);
+            ``{"observation.image": {"dtype": "image"}}`` stores those frames (``uint8``, or floats in [0, 1], as
+            ``[T, H, W, 3]`` or ``[T, 3, H, W]``) as PNG images in the parquet files rather than as h264 video.
         robot_type: stored in info.json.
         overwrite: replace an existing dataset (or unfinished write) at ``root``; the new one is written beside it
             (``.<name>.rlblocks-tmp-<hex>``) and swapped in by ``finalize``, so until then the old one stays intact.
@@ -247,8 +263,12 @@ class LeRobotWriter:
                     self._check_finite(name, values.reshape(T, -1).numpy(), index, always=True)
                 frames = _to_hwc_uint8(values)
                 videos[name] = frames
-                pick = np.round(np.linspace(0, T - 1, min(T, 100))).astype(int)
-                stats[name] = episode_stats(frames[pick].transpose(0, 3, 1, 2) / 255.0, image=True)
+                stats[name] = _frame_stats(frames)
+                continue
+            if feat["dtype"] == "image":
+                frames = self._image_frames(name, values, index)
+                stats[name] = _frame_stats(frames)
+                columns[name] = encode_png(frames)
                 continue
             array = values.reshape(T, *feat["shape"]).numpy().astype(feat["dtype"])
             if np.issubdtype(array.dtype, np.floating):
@@ -259,7 +279,8 @@ class LeRobotWriter:
                        episode_index=np.full(T, index, np.int64), index=self.frames + frame, task_index=task_index)
         with np.errstate(invalid="ignore", over="ignore"):  # NaN/inf reach here only with allow_nonfinite
             for name in columns:
-                stats[name] = episode_stats(columns[name].reshape(T, -1))
+                if name not in stats:  # image features have theirs
+                    stats[name] = episode_stats(columns[name].reshape(T, -1))
         if not self._journal_on_disk:  # the first write: the header (and a resumed dataset's episodes)
             self.header.update(features=features, key_map=_encode_key_map(key_map),
                                inferred_key_map=self._inferred_key_map)
@@ -472,9 +493,16 @@ class LeRobotWriter:
             if key not in episode.keys(include_nested=True):
                 raise KeyError(f"key_map maps {name!r} to {key!r}, which the episode lacks; fix key_map.")
             values = episode.get(key)
+            as_image = self.header["overrides"].get(name, {}).get("dtype") == "image"
+            if as_image and not _is_video(values):
+                raise ValueError(f"features[{name!r}] asks for dtype 'image', but {key!r} has shape "
+                                 f"{list(values.shape)}, not frames [T, H, W, 3] or [T, 3, H, W] (RGB); pass the "
+                                 "frames, or drop the 'image' override (nothing written).")
             if _is_video(values):
                 h, w = (values.shape[1:3]) if values.shape[-1] == 3 else values.shape[2:4]
                 feat = {"dtype": "video", "shape": [int(h), int(w), 3], "names": ["height", "width", "channel"]}
+                if as_image:  # lerobot's entry for an image feature
+                    feat = {"dtype": "image", "shape": [int(h), int(w), 3], "names": ["height", "width", "channels"]}
             else:
                 if values.ndim > 2:
                     raise NotImplementedError(f"{name!r} has shape {list(values.shape[1:])}: the writer stores "
@@ -502,7 +530,7 @@ class LeRobotWriter:
                 raise ValueError(f"episode {index} lacks {key!r} (feature {name!r}); nothing written to {self.root}. "
                                  "Every episode must carry the first one's keys.")
             values = episode.get(key)
-            if feat["dtype"] == "video":
+            if feat["dtype"] in ("video", "image"):
                 got = list(values.shape[1:]) if values.shape[-1] == 3 else [*values.shape[2:4], values.shape[1]]
                 ok, want = _is_video(values) and got == feat["shape"], f"frames {feat['shape']} (H, W, C)"
             else:
@@ -513,6 +541,22 @@ class LeRobotWriter:
             if not ok:
                 raise ValueError(f"episode {index}: {name!r} is {got} but the dataset stores {want} (nothing written "
                                  f"to {self.root}); convert it, or write it to another dataset.")
+
+    def _image_frames(self, name: str, values: torch.Tensor, index: int) -> np.ndarray:
+        """The frames of an image feature as ``uint8 [T, H, W, 3]``: uint8 as is, floats in [0, 1] scaled by 255."""
+        if values.is_floating_point():
+            flat = values.reshape(values.shape[0], -1).numpy()
+            self._check_finite(name, flat, index, always=True)
+            outside = (flat < 0) | (flat > 1)
+            if outside.any():
+                frame = int(outside.any(-1).nonzero()[0][0])
+                raise ValueError(f"{name!r} holds {flat[frame][outside[frame]][0]} at frame {frame} of episode {index} "
+                                 f"(nothing written to {self.root}): float images are in [0, 1]; scale them, or pass "
+                                 "uint8 frames.")
+        elif values.dtype != torch.uint8:
+            raise TypeError(f"{name!r} is {str(values.dtype).removeprefix('torch.')} (nothing written to {self.root}); "
+                            "image features take uint8 frames, or floats in [0, 1]: cast them.")
+        return _to_hwc_uint8(values)
 
     def _check_finite(self, name: str, array: np.ndarray, index: int, always: bool = False) -> None:
         if self.allow_nonfinite and not always:
@@ -540,6 +584,13 @@ class LeRobotWriter:
         arrays, fields, hf = [], [], {}
         for name, array in columns.items():
             feat = features[name]
+            if feat["dtype"] == "image":  # the datasets library's Image feature: the PNG bytes and a file name
+                paths = pa.array([f"frame-{t:06d}.png" for t in range(len(array))], pa.string())
+                arrays.append(pa.StructArray.from_arrays([pa.array(array, pa.binary()), paths],
+                                                         fields=list(IMAGE_TYPE)))
+                hf[name] = dict(IMAGE_HF_FEATURE)
+                fields.append(pa.field(name, IMAGE_TYPE))
+                continue
             value = _ARROW[feat["dtype"]]
             if feat["shape"] == [1]:
                 arrays.append(pa.array(array.reshape(-1), value))
