@@ -46,8 +46,10 @@ def test_every_kernel_source_is_shipped_as_package_data():
     import rlblocks.envs.bandits.fused  # noqa: F401  (their kernels register in _native.EXTENSIONS)
     import rlblocks.modules.bandits.fused  # noqa: F401
 
-    root = Path(_native.__file__).parent
-    data = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["*"]
+    # the repository's pyproject (the tests live beside it; the installed package has none); the sources are looked
+    # up beside the imported modules, so a non-editable install that did not ship them fails here
+    pyproject = Path(__file__).resolve().parents[1] / "pyproject.toml"
+    data = tomllib.loads(pyproject.read_text())["tool"]["setuptools"]["package-data"]["*"]
     sources = [ext.source for ext in _native.EXTENSIONS]
     assert {s.name for s in sources} == {"pulls.cpp", "counts.cpp", "thompson.cpp"}
     for source in sources:
