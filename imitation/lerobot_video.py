@@ -1,12 +1,22 @@
-"""Video frames of LeRobot datasets through PyAV (``pip install rlblocks[video]``): lazy decoding and h264 encoding.
+"""Video frames of LeRobot datasets: lazy decoding through kept-open decoders, and h264 encoding (PyAV).
 
 The reader stores, for each video feature, a reference per frame (which mp4, which timestamp in it) and
 :class:`LeRobotFrames` decodes the referenced frames when a batch is sampled, as ``float32 [C, H, W]`` in
 [0, 1] (the layout and range of lerobot's own dataset class, which its image statistics assume).
+
+Decoding a batch: the references (frames, successors, windows) are deduplicated, grouped by file and sorted by time;
+each file's decoder comes from a :class:`DecoderCache` (kept open between batches, least recently used closed past
+its size, reopened when the file changes on disk or in another process) and decodes forward, seeking only where a
+keyframe lies between its position and the next wanted frame. Backends: PyAV (``pip install rlblocks[video]``, the
+default) or torchcodec (``backend="torchcodec"``; needs torchcodec and the system FFmpeg libraries).
 """
 
 from __future__ import annotations
 
+import bisect
+import os
+import threading
+from collections import OrderedDict
 from fractions import Fraction
 from pathlib import Path
 
@@ -18,6 +28,12 @@ from torchrl.envs import Transform
 from .lerobot_format import LeRobotFormatError
 
 VIDEO_REF = "video_ref"
+#: the decoding backends :class:`DecoderCache` takes; ``"pyav"`` is the default
+BACKENDS = ("pyav", "torchcodec")
+#: how many decoders a :class:`DecoderCache` keeps open by default (per process)
+CACHE_SIZE = 16
+#: frames of at most this many pixels are converted to RGB on one thread (larger ones on FFmpeg's automatic count)
+SMALL_FRAME = 640 * 480
 
 
 def require_av():
@@ -32,54 +48,250 @@ def require_av():
     return av
 
 
-def decode_frames(path: Path, times: np.ndarray, fps: float) -> np.ndarray:
-    """Frames of ``path`` at ``times`` (seconds) as ``uint8 [n, H, W, 3]``; each must lie within half a frame.
-
-    A file that PyAV cannot read, or that lacks a frame, raises :class:`LeRobotFormatError` naming the path.
-    """
-    av = require_av()
-    tol = 0.5 / fps
-    out: list = [None] * len(times)
+def require_torchcodec():
+    """Import torchcodec's ``VideoDecoder`` or fail with the install line."""
     try:
-        with av.open(str(path)) as container:
-            if not container.streams.video:
+        from torchcodec.decoders import VideoDecoder
+    except (ImportError, RuntimeError, OSError) as err:  # torchcodec raises RuntimeError when FFmpeg's libs are absent
+        raise ImportError(
+            "video_backend='torchcodec' needs torchcodec and the system FFmpeg libraries (`pip install torchcodec` "
+            f"and e.g. `apt-get install ffmpeg`); it failed to load ({type(err).__name__}: {str(err)[:200]}). Use "
+            "video_backend='pyav' (the default) instead."
+        ) from err
+    return VideoDecoder
+
+
+class PyAVDecoder:
+    """One video file kept open in PyAV: decodes frames at sorted times, seeking only past keyframes.
+
+    A wanted time ``t`` is served by decoding forward from the current position unless ``t`` lies behind it or a
+    keyframe more than two frames ahead of it precedes ``t`` (then one seek to that keyframe). Each frame must lie
+    within half a frame (``0.5 / fps``) of its time.
+    """
+
+    def __init__(self, path: Path, fps: float):
+        av = require_av()
+        self.path, self.tol, self._av = Path(path), 0.5 / fps, av
+        self.lock = threading.Lock()
+        try:
+            self.container = av.open(str(path))
+            if not self.container.streams.video:
                 raise LeRobotFormatError(f"{path}: holds no video stream.")
-            stream = container.streams.video[0]
-            frames, frame, frame_t = None, None, -np.inf
-            for i in np.argsort(times, kind="stable"):
-                t = float(times[i])
-                if frames is None or t < frame_t - tol or t > frame_t + 2.0:
-                    container.seek(max(int(t / stream.time_base), 0), stream=stream, backward=True)
-                    frames, frame, frame_t = container.decode(stream), None, -np.inf
-                while frame is None or frame_t < t - tol:
-                    frame = next(frames, None)
-                    if frame is None:
-                        raise LeRobotFormatError(f"{path}: no frame at {t:.4f} s (the video ends earlier); the file "
-                                                 "is truncated.")
-                    frame_t = float(frame.pts * stream.time_base)
-                if abs(frame_t - t) > tol:
-                    raise LeRobotFormatError(f"{path}: no frame within {tol:.4f} s of {t:.4f} s (nearest "
-                                             f"{frame_t:.4f} s).")
-                out[i] = frame.to_ndarray(format="rgb24")
-    except av.error.FFmpegError as err:
-        raise LeRobotFormatError(f"{path}: PyAV cannot decode it ({type(err).__name__}: {err}); the file is truncated "
-                                 "or corrupt.") from err
-    return np.stack(out)
+            self.stream = self.container.streams.video[0]
+            base = self.stream.time_base
+            self._base = float(base)
+            #: presentation times (s) of the keyframes, from one pass over the packets (no decoding)
+            self.keyframes = sorted(float(p.pts * base) for p in self.container.demux(self.stream)
+                                    if p.is_keyframe and p.pts is not None)
+        except av.error.FFmpegError as err:
+            raise self._error(err) from err
+        self._frames, self._frame, self._frame_t, self._rgb = None, None, -np.inf, None
+        self._reformatter = av.video.reformatter.VideoReformatter()
+
+    def _error(self, err) -> LeRobotFormatError:
+        return LeRobotFormatError(f"{self.path}: PyAV cannot decode it ({type(err).__name__}: {err}); the file is "
+                                  "truncated or corrupt.")
+
+    def _seek(self, t: float) -> None:
+        self.container.seek(max(int(t / self.stream.time_base), 0), stream=self.stream, backward=True)
+        self._frames, self._frame, self._frame_t = self.container.decode(self.stream), None, -np.inf
+        self._rgb = None
+
+    def _keyframe_before(self, t: float) -> float:
+        i = bisect.bisect_right(self.keyframes, t + self.tol) - 1
+        return self.keyframes[i] if i >= 0 else -np.inf
+
+    def frames(self, times: np.ndarray) -> np.ndarray:
+        """Frames at ``times`` (seconds, sorted ascending) as ``uint8 [n, H, W, 3]``."""
+        out = []
+        try:
+            for t in map(float, times):
+                if self._frame is not None and abs(self._frame_t - t) <= self.tol:  # the frame just decoded again
+                    out.append(self._array())
+                    continue
+                # seek when t is behind, or when a keyframe past the next two frames lets decoding skip frames
+                if (self._frames is None or t < self._frame_t - self.tol
+                        or self._keyframe_before(t) > self._frame_t + 5 * self.tol):
+                    self._seek(self._keyframe_before(t) if self.keyframes else t)
+                if not self._advance(t):  # the seek landed past t (an odd index): decode from the start instead
+                    self._seek(0.0)
+                    if not self._advance(t):
+                        raise LeRobotFormatError(f"{self.path}: no frame within {self.tol:.4f} s of {t:.4f} s "
+                                                 f"(nearest {self._frame_t:.4f} s).")
+                out.append(self._array())
+        except self._av.error.FFmpegError as err:
+            self._frames = None
+            raise self._error(err) from err
+        except LeRobotFormatError:
+            self._frames = None
+            raise
+        return np.stack(out) if out else np.empty((0, 0, 0, 3), np.uint8)
+
+    def _array(self) -> np.ndarray:
+        if self._rgb is None:
+            # our own reformatter, not PyAV's per-thread one: that one's scaler threads, if made before a fork, hang
+            # the child (a DataLoader worker) on its first conversion
+            # (one scaler thread for small frames: starting threads costs ~20x the conversion of a 96x96 frame)
+            threads = 1 if self._frame.width * self._frame.height <= SMALL_FRAME else 0
+            self._rgb = self._reformatter.reformat(self._frame, format="rgb24", threads=threads).to_ndarray()
+        return self._rgb
+
+    def _advance(self, t: float) -> bool:
+        """Decode forward to the frame at ``t``; False when the decoder is already past it."""
+        while self._frame is None or self._frame_t < t - self.tol:
+            self._frame = next(self._frames, None)
+            if self._frame is None:
+                self._frames = None
+                raise LeRobotFormatError(f"{self.path}: no frame at {t:.4f} s (the video ends earlier); the file is "
+                                         "truncated.")
+            self._frame_t, self._rgb = self._frame.pts * self._base, None
+        return abs(self._frame_t - t) <= self.tol
+
+    def close(self) -> None:
+        self._frames = None
+        self.container.close()
+
+
+class TorchCodecDecoder:
+    """One video file kept open in torchcodec (``seek_mode="exact"``); same contract as :class:`PyAVDecoder`."""
+
+    def __init__(self, path: Path, fps: float):
+        VideoDecoder = require_torchcodec()
+        self.path, self.tol, self.lock = Path(path), 0.5 / fps, threading.Lock()
+        try:
+            self.decoder = VideoDecoder(str(path), seek_mode="exact", dimension_order="NHWC", num_ffmpeg_threads=1)
+        except (RuntimeError, ValueError) as err:
+            raise LeRobotFormatError(f"{path}: torchcodec cannot decode it ({type(err).__name__}: {err}); the file is "
+                                     "truncated or corrupt.") from err
+
+    def frames(self, times: np.ndarray) -> np.ndarray:
+        """Frames at ``times`` (seconds, sorted ascending) as ``uint8 [n, H, W, 3]``."""
+        times = np.asarray(times, np.float64)
+        # a frame is "played at" [pts, pts + duration): ask a quarter frame in, so float rounding of t cannot fall back
+        try:
+            batch = self.decoder.get_frames_played_at(seconds=(times + self.tol / 2).tolist())
+        except (RuntimeError, IndexError, ValueError) as err:
+            raise LeRobotFormatError(f"{self.path}: no frames at {times.min():.4f}..{times.max():.4f} s ({err}); the "
+                                     "file is truncated or corrupt.") from err
+        got = batch.pts_seconds.numpy()
+        far = np.abs(got - times) > self.tol
+        if far.any():
+            i = int(np.argmax(far))
+            raise LeRobotFormatError(f"{self.path}: no frame within {self.tol:.4f} s of {times[i]:.4f} s (nearest "
+                                     f"{got[i]:.4f} s).")
+        return batch.data.numpy()
+
+    def close(self) -> None:
+        self.decoder = None
+
+
+#: decoders a forked child inherited from its parent: unusable there, and kept so that they are never freed there
+_INHERITED: list = []
+
+
+class DecoderCache:
+    """Open video decoders, one per file, in this process; the least recently used is dropped past ``size``.
+
+    An entry is keyed by the file's path, size and modification time (a file changed on disk gets a fresh decoder)
+    and belongs to the process that opened it: in a forked child (a ``DataLoader`` worker) the cache starts empty, and
+    a pickled cache (a spawned child) carries only its settings. Decoding holds each decoder's lock, so the prefetch
+    threads of a replay buffer may share one cache.
+    """
+
+    def __init__(self, size: int = CACHE_SIZE, backend: str = "pyav"):
+        if backend not in BACKENDS:
+            raise ValueError(f"video backend must be one of {BACKENDS}, got {backend!r}.")
+        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+            raise ValueError(f"decoder cache size must be a positive int (decoders kept open), got {size!r}.")
+        self.size, self.backend = size, backend
+        self._reset()
+
+    def _reset(self) -> None:
+        self._pid, self._lock, self._entries = os.getpid(), threading.Lock(), OrderedDict()
+
+    def _forked(self) -> None:
+        # The parent's decoders are kept, never freed here: freeing one joins codec threads that a forked child lacks.
+        _INHERITED.append(self._entries)
+        self._reset()
+
+    def __getstate__(self):
+        return {"size": self.size, "backend": self.backend}
+
+    def __setstate__(self, state):
+        self.size, self.backend = state["size"], state["backend"]
+        self._reset()
+
+    def __len__(self) -> int:
+        return len(self._entries) if self._pid == os.getpid() else 0
+
+    def get(self, path: Path, fps: float):
+        """The open decoder of ``path`` (opened now when absent, stale, or opened by another process)."""
+        try:
+            stat = os.stat(path)
+        except FileNotFoundError as err:
+            raise LeRobotFormatError(f"{path} not found (it was there when the dataset was loaded); re-download the "
+                                     "dataset, or load without video (video=False).") from err
+        key = (str(path), fps)
+        if self._pid != os.getpid():  # forked: the parent's decoders (and a lock it may hold) are not ours
+            self._forked()
+        with self._lock:
+            entry = self._entries.get(key)
+            if entry is not None and entry[0] == (stat.st_size, stat.st_mtime_ns):
+                self._entries.move_to_end(key)
+                return entry[1]
+        decoder = (PyAVDecoder if self.backend == "pyav" else TorchCodecDecoder)(path, fps)
+        with self._lock:
+            self._entries[key] = ((stat.st_size, stat.st_mtime_ns), decoder)
+            self._entries.move_to_end(key)
+            while len(self._entries) > self.size:
+                self._entries.popitem(last=False)  # dropped, not closed: a prefetch thread may still be using it
+        return decoder
+
+    def clear(self) -> None:
+        """Drop every decoder (they close when no thread uses them any more)."""
+        with self._lock:
+            self._entries.clear()
+
+
+def decode_frames(path: Path, times: np.ndarray, fps: float, cache: DecoderCache | None = None) -> np.ndarray:
+    """Frames of ``path`` at ``times`` (seconds, any order) as ``uint8 [n, H, W, 3]``; each within half a frame.
+
+    Decodes through ``cache`` (a decoder kept open) when given, else opens the file for this call. A file that cannot
+    be read, or that lacks a frame, raises :class:`LeRobotFormatError` naming the path.
+    """
+    times = np.asarray(times, np.float64)
+    order = np.argsort(times, kind="stable")
+    decoder = cache.get(path, fps) if cache is not None else PyAVDecoder(path, fps)
+    with decoder.lock:
+        decoded = decoder.frames(times[order])
+    if cache is None:
+        decoder.close()
+    out = np.empty_like(decoded)
+    out[order] = decoded
+    return out
 
 
 class LeRobotFrames(Transform):
     """Replay-buffer transform that adds the task strings and decodes video frames of a sampled batch.
+
+    Every ``("video_ref", *key)`` and ``("next", "video_ref", *key)`` reference of a video feature (of any batch shape,
+    windows included) is decoded in one grouped pass per feature: each distinct (file, time) once, file by file in
+    time order, through :attr:`cache`.
 
     Args:
         tasks: task strings indexed by ``task_index``.
         videos: TorchRL key of each video feature.
         video_files: the mp4 paths that the stored ``("video_ref", *key, "file")`` indices point into.
         fps: the dataset frame rate (sets the timestamp tolerance).
+        backend: ``"pyav"`` (default) or ``"torchcodec"``.
+        cache_size: decoders kept open per process.
     """
 
-    def __init__(self, tasks: list[str], videos: list, video_files: list[Path], fps: float):
+    def __init__(self, tasks: list[str], videos: list, video_files: list[Path], fps: float, *, backend: str = "pyav",
+                 cache_size: int = CACHE_SIZE):
         super().__init__(in_keys=[], out_keys=[])
         self.tasks, self.videos, self.video_files, self.fps = list(tasks), list(videos), list(video_files), fps
+        self.cache = DecoderCache(cache_size, backend)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         # A buffer may hand over its storage itself (rb[:]): work on a shallow copy so no transform writes into it.
@@ -90,38 +302,76 @@ class LeRobotFrames(Transform):
             strings = picked.tolist() if isinstance(picked, np.ndarray) else str(picked)
             # a single frame (rb[i]) has a 0-dim index: one string, not a stack
             tensordict.set("task", strings if isinstance(strings, str) else NonTensorStack.from_list(strings))
+        keys = tensordict.keys(include_nested=True)
         for key in self.videos:
             key = key if isinstance(key, tuple) else (key,)
-            for prefix in ((), ("next",)):
-                ref = (*prefix, VIDEO_REF, *key)
-                if ref not in tensordict.keys(include_nested=True):
-                    continue
-                tensordict.set((*prefix, *key), self._decode(tensordict.get(ref), key, tensordict.get("episode", None)))
+            refs = [(prefix, tensordict.get((*prefix, VIDEO_REF, *key))) for prefix in ((), ("next",))
+                    if (*prefix, VIDEO_REF, *key) in keys]
+            if refs:
+                pixels = self.decode([ref for _, ref in refs], key, tensordict.get("episode", None))
+                for (prefix, _), value in zip(refs, pixels, strict=True):
+                    tensordict.set((*prefix, *key), value)
         if VIDEO_REF in tensordict.keys():
             tensordict = tensordict.exclude(VIDEO_REF, ("next", VIDEO_REF))
         return tensordict
 
     _call = forward
 
-    def _decode(self, ref: TensorDictBase, key: tuple, episode: torch.Tensor | None = None) -> torch.Tensor:
-        shape = ref.batch_size
-        files, times = ref["file"].reshape(-1).cpu().numpy(), ref["time"].reshape(-1).cpu().numpy()
+    def decode(self, refs: list[TensorDictBase], key: tuple = (), episode: torch.Tensor | None = None
+               ) -> list[torch.Tensor]:
+        """The frames of each reference TensorDict (``file``, ``time`` entries) as ``float32 [*shape, C, H, W]``."""
+        files = np.concatenate([ref["file"].reshape(-1).cpu().numpy() for ref in refs])
+        times = np.concatenate([ref["time"].reshape(-1).cpu().numpy() for ref in refs])
+        order = np.lexsort((times, files))
+        f_sorted, t_sorted = files[order], times[order]
+        new = np.ones(len(order), bool)
+        new[1:] = (f_sorted[1:] != f_sorted[:-1]) | (t_sorted[1:] != t_sorted[:-1])
+        inverse = np.empty(len(order), np.int64)
+        inverse[order] = np.cumsum(new) - 1
+        u_files, u_times = f_sorted[new], t_sorted[new]
+        bounds = np.r_[0, np.nonzero(u_files[1:] != u_files[:-1])[0] + 1, len(u_files)]
         frames = None
-        for f in np.unique(files):
-            rows = np.nonzero(files == f)[0]
+        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+            f = int(u_files[lo])
             try:
-                decoded = decode_frames(self.video_files[int(f)], times[rows], self.fps)
+                decoder = self.cache.get(self.video_files[f], self.fps)
+                with decoder.lock:
+                    decoded = decoder.frames(u_times[lo:hi])  # times are sorted within a file
             except LeRobotFormatError as err:
-                eps = "?" if episode is None else sorted(set(episode.reshape(-1).cpu().numpy()[rows].tolist()))
+                eps = _episodes_of(refs, episode, f)
                 raise LeRobotFormatError(
                     f"video {key} of episodes {eps}: {err} Re-download the dataset or re-record those episodes; or "
                     "load without video (video=False) or without those episodes (episodes=[...])."
                 ) from err
             if frames is None:
-                frames = np.empty((len(files), *decoded.shape[1:]), np.uint8)
-            frames[rows] = decoded
-        pixels = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(255.0)
-        return pixels.reshape(*shape, *pixels.shape[1:]).to(ref.device)
+                frames = np.empty((len(u_files), *decoded.shape[1:]), np.uint8)
+            if decoded.shape[1:] != frames.shape[1:]:
+                raise LeRobotFormatError(f"video {key}: {self.video_files[f]} holds frames of {decoded.shape[1:]} but "
+                                         f"other files of the feature hold {frames.shape[1:]}; re-encode it.")
+            frames[lo:hi] = decoded
+        unique = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(255.0)  # each distinct frame converted once
+        out, start = [], 0
+        for k, ref in enumerate(refs):
+            n = ref.batch_size.numel()
+            seg = inverse[start:start + n]
+            if k == 0 and n and (np.diff(seg) == 1).all():  # distinct frames in order (a sequential read): a view
+                pixels = unique[int(seg[0]):int(seg[0]) + n]
+            else:  # a copy, so that no two outputs share memory (an in-place edit of one never shows in another)
+                pixels = unique.index_select(0, torch.from_numpy(seg))
+            out.append(pixels.reshape(*ref.batch_size, *pixels.shape[1:]).to(ref.device))
+            start += n
+        return out
+
+
+def _episodes_of(refs: list[TensorDictBase], episode: torch.Tensor | None, file: int) -> list | str:
+    """The episodes whose references point into ``file`` (for error messages)."""
+    if episode is None:
+        return "?"
+    found = set()
+    for ref in refs:
+        ep = episode.reshape(tuple(episode.shape) + (1,) * (ref.batch_dims - episode.dim())).expand(ref.batch_size)
+        found.update(ep[ref["file"] == file].reshape(-1).tolist())
+    return sorted(found)
 
 
 class VideoEncoder:

@@ -6,6 +6,10 @@
 at the feature's key, the frames at those offsets ``[*batch, T, *shape]``, clamped to its episode (an offset before
 the first frame repeats the first frame, one past the last repeats the last), and at ``<key>_is_pad`` a bool
 ``[*batch, T]`` that is True where the offset left the episode: lerobot 0.4's ``_get_query_indices`` rule.
+
+A video feature's window is gathered as frame references (``("video_ref", *key)`` of shape ``[*batch, T]``), which
+:class:`~rlblocks.imitation.lerobot_video.LeRobotFrames` then decodes with the batch's other frames (this transform
+runs before it), to ``float32 [*batch, T, C, H, W]``.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import Transform
+
+from .lerobot_video import VIDEO_REF
 
 #: lerobot's default ``tolerance_s`` (``LeRobotDataset``): how far an offset may be from a whole frame.
 TOLERANCE_S = 1e-4
@@ -78,12 +84,18 @@ class LeRobotWindows(Transform):
         episodes: episode index of each stored episode, in storage order.
         lengths: their lengths (frames).
         first_frames: their first ``frame`` value (0 in datasets lerobot writes).
+        videos: the keys of video features (stored as ``("video_ref", *key)`` references); their windows are
+            references, decoded by the ``LeRobotFrames`` transform after this one.
     """
 
     def __init__(self, source: TensorDictBase, keys: dict, episodes: Sequence[int], lengths: Sequence[int],
-                 first_frames: Sequence[int]):
+                 first_frames: Sequence[int], *, videos: Sequence = ()):
         super().__init__(in_keys=[], out_keys=[])
-        self.source, self.offsets = source, dict(keys)
+        self.offsets = dict(keys)
+        videos = {_as_tuple(k) for k in videos}
+        #: where each windowed key's stored values live in ``source`` (a video's frame references)
+        self.stored = {k: (VIDEO_REF, *_as_tuple(k)) if _as_tuple(k) in videos else k for k in self.offsets}
+        self.source = source.select(*self.stored.values())
         episodes = torch.as_tensor(list(episodes), dtype=torch.int64)
         lengths = torch.as_tensor(list(lengths), dtype=torch.int64)
         size = int(episodes.max()) + 1 if len(episodes) else 0
@@ -95,6 +107,7 @@ class LeRobotWindows(Transform):
         self.first[episodes] = torch.as_tensor(list(first_frames), dtype=torch.int64)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = tensordict.copy()  # a buffer may hand over its storage itself (rb[:]): never write into it
         episode, frame = tensordict.get("episode").cpu(), tensordict.get("frame").cpu()
         known = (episode >= 0) & (episode < len(self.start))
         known[known.clone()] = self.start[episode[known]] >= 0
@@ -104,11 +117,11 @@ class LeRobotWindows(Transform):
         position = frame - self.first[episode]
         for key, offsets in self.offsets.items():
             rows, is_pad = window_rows(position, self.length[episode], self.start[episode], offsets)
-            values = self.source.get(key)[rows.reshape(-1)]
+            values = self.source.get(self.stored[key])[rows.reshape(-1)]
             values = values.reshape(*rows.shape, *values.shape[1:])
             if tensordict.device is not None:
                 values, is_pad = values.to(tensordict.device), is_pad.to(tensordict.device)
-            tensordict.set(key, values)
+            tensordict.set(self.stored[key], values)
             tensordict.set(pad_key(key), is_pad)
         return tensordict
 
@@ -118,3 +131,7 @@ class LeRobotWindows(Transform):
 def pad_key(key):
     """The padding-mask key of a windowed key: ``("observation", "state") -> ("observation", "state_is_pad")``."""
     return (*key[:-1], f"{key[-1]}_is_pad") if isinstance(key, tuple) else f"{key}_is_pad"
+
+
+def _as_tuple(key) -> tuple:
+    return key if isinstance(key, tuple) else (key,)

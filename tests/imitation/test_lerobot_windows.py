@@ -121,9 +121,12 @@ def test_bad_windows(reach, windows, error, pattern):
         load_lerobot(reach, delta_timestamps=windows)
 
 
-def test_video_windows_refused(pusht):
-    with pytest.raises(NotImplementedError, match=r"observation\.image'\]: windows of video features are not"):
-        load_lerobot(pusht, delta_timestamps={"observation.image": [0.0]})
+def test_video_windows_are_decoded(pusht):
+    # frames checked pixel for pixel against a full decode in test_lerobot_video_cache.py
+    got = load_lerobot(pusht, delta_timestamps={"observation.image": [-0.1, 0.0]}, progress=False)[torch.tensor([0, 1])]
+    assert got["observation", "image"].shape == (2, 2, 3, 96, 96)
+    assert got["observation", "image_is_pad"].tolist() == [[True, False], [False, False]]
+    torch.testing.assert_close(got["observation", "image"][1, 0], got["observation", "image"][0, 1], rtol=0, atol=0)
 
 
 def test_windows_with_capacity_refused(reach):

@@ -1,0 +1,159 @@
+"""Video frames of a LeRobot dataset: rlblocks' ``load_lerobot`` vs lerobot's ``LeRobotDataset`` vs raw PyAV.
+
+Same files, same run, rounds interleaved (ours, lerobot, raw PyAV, ...), one thread each; the median round is reported:
+
+- single: ``rb[i]`` / ``ds[i]`` at random i (ours decodes the frame and its successor ``("next", key)``);
+- batch32: random batches of 32 (ours ``rb.sample()``; lerobot has no batch access: 32 ``ds[i]``, as a
+  ``DataLoader(num_workers=0)`` does);
+- sequential: every frame in order, 32 at a time (ours ``rb[i:i+32]``, frames and successors as float32), against
+  raw PyAV decoding the whole file to uint8 RGB (``container.decode`` + ``to_ndarray("rgb24")`` or a 1-thread
+  reformatter, the faster).
+
+lerobot cannot be installed beside torch 2.14: its side runs in another venv (``--lerobot-python``, holding
+lerobot 0.4.4 --no-deps, its dataset packages and torchcodec; see /work/shared/DESIGN.md) in a subprocess.
+
+    .venv/bin/python bench/lerobot_video.py [--dataset tests/data/lerobot/pusht_video] [--rounds 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rlblocks.imitation.lerobot import load_lerobot
+
+ROOT = Path(__file__).resolve().parents[1]
+LEROBOT_SIDE = r"""
+import json, sys, time
+import numpy as np, torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+torch.set_num_threads(1)
+root, n_single, n_batches, backend = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+ds = LeRobotDataset("local/bench", root=root, video_backend=backend)
+rng = np.random.default_rng(0)
+ds[0]
+t = time.perf_counter()
+for i in rng.integers(0, len(ds), n_single):
+    ds[int(i)]
+single = n_single / (time.perf_counter() - t)
+t = time.perf_counter()
+for _ in range(n_batches):
+    for i in rng.integers(0, len(ds), 32):
+        ds[int(i)]
+print(json.dumps({"single": single, "batch32": n_batches * 32 / (time.perf_counter() - t)}))
+"""
+
+
+def ours(root: Path, backend: str, n_single: int, n_batches: int) -> dict:
+    rb = load_lerobot(root, batch_size=32, video_backend=backend, progress=False)
+    rng = np.random.default_rng(0)
+    rb[0]
+    t = time.perf_counter()
+    for i in rng.integers(0, len(rb), n_single):
+        rb[int(i)]
+    single = n_single / (time.perf_counter() - t)
+    t = time.perf_counter()
+    for _ in range(n_batches):
+        rb.sample()
+    batch = n_batches * 32 / (time.perf_counter() - t)
+    t = time.perf_counter()
+    for i in range(0, len(rb), 32):
+        rb[i:i + 32]
+    return {"single": single, "batch32": batch, "sequential": len(rb) / (time.perf_counter() - t)}
+
+
+def raw_pyav(files: list[Path]) -> dict:
+    """Decode every frame to ``uint8`` RGB, the faster of PyAV's default ``to_ndarray`` and a 1-thread reformatter."""
+    import av
+    from av.video.reformatter import VideoReformatter
+
+    rates = []
+    for one_thread in (False, True):
+        n, t = 0, time.perf_counter()
+        for path in files:
+            with av.open(str(path)) as container:
+                scaler = VideoReformatter()
+                for frame in container.decode(video=0):
+                    if one_thread:
+                        scaler.reformat(frame, format="rgb24", threads=1).to_ndarray()
+                    else:
+                        frame.to_ndarray(format="rgb24")
+                    n += 1
+        rates.append(n / (time.perf_counter() - t))
+    return {"sequential": max(rates)}
+
+
+def lerobot(python: str, root: Path, n_single: int, n_batches: int, backend: str) -> dict:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    out = subprocess.run([python, "-c", LEROBOT_SIDE, str(root), str(n_single), str(n_batches), backend],
+                         capture_output=True, text=True, env=env, check=False)
+    if out.returncode:
+        raise RuntimeError(f"lerobot side failed:\n{out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", type=Path, default=ROOT / "tests" / "data" / "lerobot" / "pusht_video")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--n-single", type=int, default=300)
+    parser.add_argument("--n-batches", type=int, default=15)
+    parser.add_argument("--lerobot-python", default="/tmp/lerobot-venv/bin/python")
+    parser.add_argument("--lerobot-backend", default="torchcodec", help="lerobot 0.4.4's pyav path needs "
+                        "torchvision's removed VideoReader, so torchcodec is the one that runs")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    files = load_lerobot(args.dataset, progress=False).meta.video_files
+    backends = ["pyav"]
+    try:
+        from torchcodec.decoders import VideoDecoder  # noqa: F401
+
+        backends.append("torchcodec")
+    except (ImportError, RuntimeError, OSError):
+        pass
+    rows: dict[str, list[dict]] = {}
+    load = [os.getloadavg()]
+    for _ in range(args.rounds):
+        for backend in backends:
+            rows.setdefault(f"rlblocks ({backend})", []).append(ours(args.dataset, backend, args.n_single,
+                                                                     args.n_batches))
+        if Path(args.lerobot_python).exists():
+            rows.setdefault(f"lerobot 0.4.4 ({args.lerobot_backend})", []).append(
+                lerobot(args.lerobot_python, args.dataset, args.n_single, args.n_batches, args.lerobot_backend))
+        rows.setdefault("raw PyAV", []).append(raw_pyav(files))
+        load.append(os.getloadavg())
+    print(f"dataset {args.dataset.name}: {sum(1 for _ in files)} video file(s); {args.rounds} interleaved rounds, "
+          f"median; 1 thread each; load average (1 min) {min(x[0] for x in load):.1f}..{max(x[0] for x in load):.1f} "
+          f"on {os.cpu_count()} cores (a shared machine)")
+    print(f"| {'frames/s':28} | {'single rb[i]':>12} | {'batch of 32':>12} | {'sequential':>12} |")
+    print(f"|{'-' * 30}|{'-' * 14}|{'-' * 14}|{'-' * 14}|")
+    for name, runs in rows.items():
+        cells = [statistics.median(r[k] for r in runs) if k in runs[0] else None
+                 for k in ("single", "batch32", "sequential")]
+        print(f"| {name:28} | " + " | ".join(f"{c:12.0f}" if c is not None else f"{'-':>12}" for c in cells) + " |")
+    # the load moves between rounds: ratios within a round are the steadier comparison
+    peer = next((k for k in rows if k.startswith("lerobot")), None)
+    for name in (k for k in rows if k.startswith("rlblocks")):
+        ours_runs = rows[name]
+        parts = [f"sequential / raw PyAV {_ratio(ours_runs, rows['raw PyAV'], 'sequential')}"]
+        if peer is not None:
+            parts = [f"single / lerobot {_ratio(ours_runs, rows[peer], 'single')}",
+                     f"batch32 / lerobot {_ratio(ours_runs, rows[peer], 'batch32')}", *parts]
+        print(f"{name}: " + "; ".join(parts) + " (median of per-round ratios, each round's values)")
+
+
+def _ratio(a: list[dict], b: list[dict], key: str) -> str:
+    per_round = [x[key] / y[key] for x, y in zip(a, b, strict=True)]
+    return f"{statistics.median(per_round):.2f}x [{', '.join(f'{r:.2f}' for r in per_round)}]"
+
+
+if __name__ == "__main__":
+    main()
