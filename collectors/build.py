@@ -109,7 +109,8 @@ def make_collector(
     common = dict(frames_per_batch=frames_per_batch, total_frames=total_frames, device=device, **collector_kwargs)
     with keep_rng_state():  # building and seeding draws nothing from the global generators (exact --resume)
         if backend == "direct":
-            collector = Collector(make_env(), policy, **common)
+            # the recipes' policies are feed-forward: no InitTracker/primer to register (TorchRL 0.15 warns otherwise)
+            collector = Collector(make_env(), policy, **{"auto_register_policy_transforms": False, **common})
         elif backend == "process":
             if isinstance(policy, torch.nn.Module) and "weight_sync_schemes" not in common:
                 from torchrl.weight_update import SharedMemWeightSyncScheme
