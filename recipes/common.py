@@ -347,7 +347,7 @@ def demo_folder(root: str | Path, *, fix: str) -> bool:
 
     Anything else (a non-empty folder without ``meta/info.json``, an interrupted recording, a file) is a
     ``SystemExit`` ending with ``fix`` (what to pass instead)."""
-    from rlblocks.imitation.lerobot_format import UNFINISHED_MARKER
+    from rlblocks.imitation.lerobot.format import UNFINISHED_MARKER
 
     root = Path(root)
     if (root / UNFINISHED_MARKER).exists():

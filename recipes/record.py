@@ -74,7 +74,7 @@ def record_demos(root, *, env_id: str = "FetchReach-v4", episodes: int = 20, noi
 
     from rlblocks.envs.goal_env import make_goal_env
     from rlblocks.imitation import record
-    from rlblocks.imitation.lerobot_write import is_lerobot_dataset, written_episodes
+    from rlblocks.imitation.lerobot.write import is_lerobot_dataset, written_episodes
 
     check_flags(episodes, noise, frames_per_batch)
     root = Path(root)

@@ -15,7 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from rlblocks.imitation.lerobot import LeRobotFormatError, load_lerobot, stats_transform
-from rlblocks.imitation.lerobot_format import UNFINISHED_MARKER, UnfinishedWriteError
+from rlblocks.imitation.lerobot.format import UNFINISHED_MARKER, UnfinishedWriteError
 
 DATA_FILE = "data/chunk-000/file-000.parquet"
 EPISODES_FILE = "meta/episodes/chunk-000/file-000.parquet"

@@ -21,8 +21,9 @@ from PIL import Image
 from tensordict import TensorDict
 
 from rlblocks.imitation.lerobot import LeRobotFormatError, LeRobotWriter, load_lerobot
-from rlblocks.imitation.lerobot_format import UNFINISHED_MARKER, episode_stats, pixel_stats
-from rlblocks.imitation.lerobot_write import STAGING
+from rlblocks.imitation.lerobot.format import UNFINISHED_MARKER
+from rlblocks.imitation.lerobot.stats import episode_stats, pixel_stats
+from rlblocks.imitation.lerobot.write import STAGING
 
 DATA_FILE = "data/chunk-000/file-000.parquet"
 KEY_MAP = {"observation.image": ("observation", "image"), "observation.state": ("observation", "state"),

@@ -16,9 +16,9 @@ import pytest
 import torch
 from torchrl.data import LazyMemmapStorage
 
-from rlblocks.imitation import lerobot_read
 from rlblocks.imitation.lerobot import LeRobotFormatError, load_lerobot
-from rlblocks.imitation.lerobot_memmap import MANIFEST
+from rlblocks.imitation.lerobot import read as lerobot_read
+from rlblocks.imitation.lerobot.memmap import MANIFEST
 
 DATA_FILE = "data/chunk-000/file-000.parquet"
 VIDEO_FILE = "videos/observation.image/chunk-000/file-000.mp4"

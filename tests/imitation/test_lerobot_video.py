@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from rlblocks.imitation.lerobot import load_lerobot
-from rlblocks.imitation.lerobot_video import VideoEncoder
+from rlblocks.imitation.lerobot.video import VideoEncoder
 
 
 def _all_frames(path) -> np.ndarray:

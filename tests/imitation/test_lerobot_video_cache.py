@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from rlblocks.imitation.lerobot import load_lerobot
-from rlblocks.imitation.lerobot_format import LeRobotFormatError
-from rlblocks.imitation.lerobot_video import DecoderCache, VideoEncoder, decode_frames
+from rlblocks.imitation.lerobot.format import LeRobotFormatError
+from rlblocks.imitation.lerobot.video import DecoderCache, VideoEncoder, decode_frames
 
 av = pytest.importorskip("av")
 

@@ -13,14 +13,14 @@ import pytest
 import torch
 
 from rlblocks.imitation.lerobot import load_lerobot
-from rlblocks.imitation.lerobot_format import (
+from rlblocks.imitation.lerobot.format import feature_to_key
+from rlblocks.imitation.lerobot.stats import (
     aggregate_stats,
-    feature_to_key,
     read_episode_stats,
     read_stats,
     stats_quantile_aggregation,
 )
-from rlblocks.imitation.lerobot_windows import delta_indices, pad_key, window_rows
+from rlblocks.imitation.lerobot.windows import delta_indices, pad_key, window_rows
 
 REF = Path(__file__).resolve().parents[1] / "data" / "lerobot_windows"
 CASES = json.loads((REF / "cases.json").read_text())

@@ -15,8 +15,8 @@ import torch
 from tensordict import TensorDict
 
 from rlblocks.imitation.lerobot import LeRobotWriter, load_lerobot
-from rlblocks.imitation.lerobot_format import UNFINISHED_MARKER
-from rlblocks.imitation.lerobot_write import TMP_TAG
+from rlblocks.imitation.lerobot.format import UNFINISHED_MARKER
+from rlblocks.imitation.lerobot.write import TMP_TAG
 
 N = 6  # episodes each child writes
 BASE = 2  # episodes of the dataset an overwrite replaces or an append extends

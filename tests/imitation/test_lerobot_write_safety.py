@@ -15,8 +15,8 @@ import torch
 from tensordict import TensorDict
 
 from rlblocks.imitation.lerobot import LeRobotWriter, load_lerobot
-from rlblocks.imitation.lerobot_format import UNFINISHED_MARKER, UnfinishedWriteError
-from rlblocks.imitation.lerobot_write import STAGING, written_episodes
+from rlblocks.imitation.lerobot.format import UNFINISHED_MARKER, UnfinishedWriteError
+from rlblocks.imitation.lerobot.write import STAGING, written_episodes
 
 
 def episode(T, *, seed, pixels=False):

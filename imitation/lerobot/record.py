@@ -9,9 +9,9 @@ from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
 from torchrl.envs import EnvBase
 
-from .lerobot_format import DEFAULT_COLUMNS, feature_to_key
-from .lerobot_read import LeRobotReplayBuffer
-from .lerobot_write import LeRobotWriter
+from .format import DEFAULT_COLUMNS, feature_to_key
+from .read import LeRobotReplayBuffer
+from .write import LeRobotWriter
 
 
 def write_lerobot(root, data: TensorDictBase | ReplayBuffer, *, fps: int | None = None, task: str | None = None,

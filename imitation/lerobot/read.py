@@ -10,14 +10,14 @@ Layout of the stored TensorDict (one row per frame, TorchRL's ``("next", key)`` 
   ``("next", "done")`` is their union; root ``done``/``terminated``/``truncated`` are False as in collector data;
 - ``episode``, ``frame``, ``timestamp``, ``dataset_index`` (LeRobot's ``index``: the buffer writes its own
   ``"index"`` on sampling) and ``task_index``; the sampling transform adds the ``task`` string;
-- video features as frame references, decoded on sampling (see :mod:`rlblocks.imitation.lerobot_video`);
+- video features as frame references, decoded on sampling (see :mod:`rlblocks.imitation.lerobot.video`);
 - image features (PNG files inside the parquet, lerobot's ``dtype: "image"``) as row references, decoded on sampling
   by :class:`LeRobotImages` to what a video feature gives: ``float32 [C, H, W]`` in [0, 1].
 
 ``storage="memory"`` holds this TensorDict in RAM; ``storage="memmap"`` holds the same one in a memory-mapped cache
-(:mod:`rlblocks.imitation.lerobot_memmap`) built by decoding the data files a piece of whole episodes at a time,
+(:mod:`rlblocks.imitation.lerobot.memmap`) built by decoding the data files a piece of whole episodes at a time,
 with the same checks. ``delta_timestamps`` adds temporal windows on sampling
-(:mod:`rlblocks.imitation.lerobot_windows`).
+(:mod:`rlblocks.imitation.lerobot.windows`).
 """
 
 from __future__ import annotations
@@ -40,27 +40,24 @@ from torchrl.data.replay_buffers import SliceSampler
 from torchrl.envs import Transform
 from tqdm.auto import tqdm
 
-from . import lerobot_memmap
-from .lerobot_format import (
+from . import memmap
+from .format import (
     DEFAULT_COLUMNS,
     V30,
     LeRobotFormatError,
     check_finished,
-    check_image_column,
-    decode_png,
     feature_to_key,
-    image_hwc,
     parquet_error,
     read_episodes,
     read_info,
     read_parquet,
-    read_stats,
     read_tasks,
     resolve_root,
-    stats_quantile_aggregation,
 )
-from .lerobot_video import VIDEO_REF, LeRobotFrames
-from .lerobot_windows import LeRobotWindows, delta_indices
+from .images import check_image_column, decode_png, image_hwc
+from .stats import read_stats, stats_quantile_aggregation
+from .video import VIDEO_REF, LeRobotFrames
+from .windows import LeRobotWindows, delta_indices
 
 #: Rows decoded at a time when building a memory-mapped cache (pieces hold whole episodes, so they can be longer).
 PIECE_ROWS = 1 << 16
@@ -207,16 +204,16 @@ def load_lerobot(
         device: where the stored tensors live (``storage="memory"`` only).
         storage: ``"memory"`` (the frames in RAM) or ``"memmap"``: the non-video frames in a memory-mapped TorchRL
             ``LazyMemmapStorage`` built once from the parquet files (one file in memory at a time) into a cache
-            folder and reused until an input file changes (see :mod:`rlblocks.imitation.lerobot_memmap`); the
+            folder and reused until an input file changes (see :mod:`rlblocks.imitation.lerobot.memmap`); the
             buffer then equals the in-memory one frame for frame.
         cache_dir: where memmap caches live (default ``$RLBLOCKS_CACHE`` or ``~/.cache/rlblocks``); never the
             dataset folder.
         delta_timestamps: temporal windows, ``{feature: offsets in seconds}`` as ``LeRobotDataset`` takes them:
             sampled frames hold ``[*batch, T, *shape]`` at the feature's key and ``<key>_is_pad`` masks (see
-            :mod:`rlblocks.imitation.lerobot_windows`).
+            :mod:`rlblocks.imitation.lerobot.windows`).
         progress: show a progress bar over the data files when reading takes more than a second.
         video_backend: ``"pyav"`` (default) or ``"torchcodec"`` (needs the system FFmpeg); decoders stay open per
-            file and process (see :mod:`rlblocks.imitation.lerobot_video`).
+            file and process (see :mod:`rlblocks.imitation.lerobot.video`).
         prefetch: batches sampled ahead in background threads (TorchRL's ``ReplayBuffer(prefetch=...)``).
 
     Raises:
@@ -377,10 +374,10 @@ def _memmap_frames(meta: LeRobotMeta, groups: dict[Path, list[dict]], cache_dir,
     options = dict(episodes=[int(e["episode_index"]) for e in meta.episodes], columns=reading["columns"],
                    key_map=sorted((k, repr(v)) for k, v in meta.key_map.items()), videos=reading["videos"],
                    next_done_is=reading["next_done_is"], version=meta.version)
-    entry = lerobot_memmap.entry_dir(Path(cache_dir) if cache_dir is not None else lerobot_memmap.default_cache_dir(),
+    entry = memmap.entry_dir(Path(cache_dir) if cache_dir is not None else memmap.default_cache_dir(),
                                      root, options)
-    states = lerobot_memmap.file_states(root, inputs)
-    manifest = lerobot_memmap.read_manifest(entry)
+    states = memmap.file_states(root, inputs)
+    manifest = memmap.read_manifest(entry)
     if manifest is None or manifest.get("files") != states:
         n = sum(int(e["length"]) for e in meta.episodes)
         by_index = {int(e["episode_index"]): e for e in meta.episodes}
@@ -408,11 +405,11 @@ def _memmap_frames(meta: LeRobotMeta, groups: dict[Path, list[dict]], cache_dir,
         def video_list(_frames):
             return {"video_files": [p.relative_to(root).as_posix() for p in meta.video_files]}
 
-        lerobot_memmap.build(entry, n, chunks(), {"source": str(root.resolve()), "options": options,
+        memmap.build(entry, n, chunks(), {"source": str(root.resolve()), "options": options,
                                                   "files": states}, video_list)
         meta.cache_built = True
         pa.default_memory_pool().release_unused()  # the decoded pieces are gone: hand arrow's idle pages back
-        manifest = lerobot_memmap.read_manifest(entry)
+        manifest = memmap.read_manifest(entry)
     else:
         for rel in manifest["video_files"]:
             path = root / rel
@@ -422,7 +419,7 @@ def _memmap_frames(meta: LeRobotMeta, groups: dict[Path, list[dict]], cache_dir,
                                          "the dataset or re-record it, or load without video (video=False).")
     meta.video_files[:] = [root / rel for rel in manifest["video_files"]]
     meta.cache = entry
-    return lerobot_memmap.open_storage(entry)
+    return memmap.open_storage(entry)
 
 
 def _data_files(info: dict, episodes: list[dict]) -> list[str]:

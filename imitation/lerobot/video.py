@@ -25,7 +25,7 @@ import torch
 from tensordict import NonTensorStack, TensorDictBase
 from torchrl.envs import Transform
 
-from .lerobot_format import LeRobotFormatError
+from .format import LeRobotFormatError
 
 VIDEO_REF = "video_ref"
 #: the decoding backends :class:`DecoderCache` takes; ``"pyav"`` is the default

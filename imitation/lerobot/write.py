@@ -40,22 +40,18 @@ import pyarrow.parquet as pq
 import torch
 from tensordict import TensorDictBase
 
-from .lerobot_format import (
+from .format import (
     DATA_PATH_V30,
     EPISODES_PATH_V30,
-    IMAGE_HF_FEATURE,
-    IMAGE_TYPE,
     UNFINISHED_MARKER,
     V30,
     VIDEO_PATH_V30,
     LeRobotFormatError,
-    aggregate_stats,
-    encode_png,
-    episode_stats,
-    pixel_stats,
     read_info,
     read_tasks,
 )
+from .images import IMAGE_HF_FEATURE, IMAGE_TYPE, encode_png
+from .stats import aggregate_stats, episode_stats, pixel_stats
 
 _MB = 1024 * 1024
 _DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -655,7 +651,7 @@ class LeRobotWriter:
                                            else table.cast(tables[0].schema.remove_metadata()))
 
             _atomic(path, write)
-        from .lerobot_video import concat_videos
+        from .video import concat_videos
 
         # Video: each episode is encoded to its own staged mp4, and here the packets are remuxed into the file of the
         # usual layout (one mp4 per <= 200 MB, episodes located by timestamps), not re-encoded: the decoded frames are
@@ -684,7 +680,7 @@ class LeRobotWriter:
                                       e["length"]))
                 _atomic(path, lambda tmp, parts=parts: concat_videos(tmp, parts, self.fps))
             if "info" not in feat:
-                from .lerobot_video import probe_video_info
+                from .video import probe_video_info
 
                 feat["info"] = probe_video_info(self.work / VIDEO_PATH_V30.format(video_key=name, chunk_index=0,
                                                                                   file_index=0))
@@ -746,7 +742,7 @@ def _finish(work: Path, root: Path) -> None:
 
 def _stream_digest(path: Path) -> str:
     """The codec parameters (h264 SPS/PPS) of an mp4's video stream, as hex: equal digests concatenate."""
-    from .lerobot_video import require_av
+    from .video import require_av
 
     av = require_av()
     with av.open(str(path)) as container:
@@ -755,7 +751,7 @@ def _stream_digest(path: Path) -> str:
 
 
 def _encode(path, frames: np.ndarray, fps: int) -> None:
-    from .lerobot_video import VideoEncoder
+    from .video import VideoEncoder
 
     encoder = VideoEncoder(Path(path), fps, width=frames.shape[2], height=frames.shape[1])
     encoder.write(frames)

@@ -8,7 +8,7 @@ the first frame repeats the first frame, one past the last repeats the last), an
 ``[*batch, T]`` that is True where the offset left the episode: lerobot 0.4's ``_get_query_indices`` rule.
 
 A video feature's window is gathered as frame references (``("video_ref", *key)`` of shape ``[*batch, T]``), which
-:class:`~rlblocks.imitation.lerobot_video.LeRobotFrames` then decodes with the batch's other frames (this transform
+:class:`~rlblocks.imitation.lerobot.video.LeRobotFrames` then decodes with the batch's other frames (this transform
 runs before it), to ``float32 [*batch, T, C, H, W]``.
 """
 
@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import Transform
 
-from .lerobot_video import VIDEO_REF
+from .video import VIDEO_REF
 
 #: lerobot's default ``tolerance_s`` (``LeRobotDataset``): how far an offset may be from a whole frame.
 TOLERANCE_S = 1e-4
