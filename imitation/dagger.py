@@ -28,7 +28,7 @@ from rlblocks.collectors.dagger import ExpertRelabel, expert_action
 
 from .bc import BCLoss, train_bc
 
-__all__ = ["MixturePolicy", "aggregate", "beta_schedule", "dagger", "evaluate_policy"]
+__all__ = ["MixturePolicy", "aggregate", "beta_schedule", "dagger", "evaluate_policy", "labels_to_reach", "reaches"]
 
 
 def beta_schedule(beta: float | Sequence[float] | Callable[[int], float]) -> Callable[[int], float]:
@@ -148,11 +148,35 @@ def evaluate_policy(env: EnvBase, policy, *, episodes: int = 10, max_steps: int 
     return torch.cat(rows)[:episodes]
 
 
+def reaches(successes: int, episodes: int, target: float, *, reference: float = 1.0) -> bool:
+    """Whether ``successes`` of ``episodes`` reach ``target`` (a fraction, e.g. 0.95) of ``reference`` (a success
+    rate, e.g. the expert's), compared in whole successes: ``successes >= ceil(target * reference * episodes)``
+    with the product rounded to 6 decimals first, so a float32 ``0.95`` (0.949999988) or ``95 / 100`` both count
+    19 of 20 as 95% and 18 of 20 as not."""
+    if episodes <= 0 or not 0 <= successes <= episodes:
+        raise ValueError(f"need 0 <= successes <= episodes and episodes > 0; got {successes} of {episodes}")
+    if not (0.0 <= target <= 1.0 and 0.0 <= reference <= 1.0):
+        raise ValueError(f"target and reference are fractions in [0, 1]; got {target}, {reference}")
+    return int(successes) >= math.ceil(round(float(target) * float(reference) * episodes, 6))
+
+
+def labels_to_reach(labels: Sequence[int], success_rates: Sequence[float], episodes: int, target: float, *,
+                    reference: float = 1.0) -> int | None:
+    """The fewest ``labels`` whose success rate (over ``episodes`` episodes) :func:`reaches` ``target`` of
+    ``reference``; None if none does. Rates are turned back into counts (``round(rate * episodes)``), so float32
+    rates compare exactly."""
+    for n, rate in zip(labels, success_rates, strict=True):
+        if reaches(round(float(rate) * episodes), episodes, target, reference=reference):
+            return int(n)
+    return None
+
+
 def dagger(env: EnvBase, policy: TensorDictModuleBase, expert, buffer: ReplayBuffer, *, rounds: int,
            beta: float | Sequence[float] | Callable[[int], float] = 0.5, frames_per_round: int = 1000,
            train_steps: int | None = None, train_epochs: float | None = None,
            optimizer: torch.optim.Optimizer | None = None, lr: float = 1e-3, batch_size: int = 256,
            loss_module=None, initial_train: bool = True, eval_episodes: int = 0, eval_max_steps: int = 1000,
+           eval_env: EnvBase | None = None,
            exploration_type: ExplorationType = ExplorationType.DETERMINISTIC, action_key: NestedKey = "action",
            collector_kwargs: dict | None = None, progress: bool = True) -> TensorDict:
     """Run DAgger (module docstring) and return per-round metrics.
@@ -176,6 +200,7 @@ def dagger(env: EnvBase, policy: TensorDictModuleBase, expert, buffer: ReplayBuf
         optimizer, lr, batch_size, loss_module: passed to :func:`train_bc` (default ``BCLoss(policy)``).
         initial_train: with initial data, first train on it alone (the BC baseline, reported as round 0).
         eval_episodes, eval_max_steps: evaluate the learner after each training (:func:`evaluate_policy`).
+        eval_env: the env evaluated on (default ``env``; e.g. a batched copy, so evaluation runs in one rollout).
         exploration_type: how the learner acts in the collector (default deterministic, as in the paper).
         collector_kwargs: extra ``Collector`` arguments.
 
@@ -208,7 +233,8 @@ def dagger(env: EnvBase, policy: TensorDictModuleBase, expert, buffer: ReplayBuf
         tail = max(1, math.ceil(0.1 * m.shape[0]))
         row["bc_loss"] = m["loss"][-tail:].mean()
         if eval_episodes > 0:
-            ev = evaluate_policy(env, policy, episodes=eval_episodes, max_steps=eval_max_steps)
+            ev = evaluate_policy(env if eval_env is None else eval_env, policy, episodes=eval_episodes,
+                                 max_steps=eval_max_steps)
             row["eval_return"] = ev["return"].float().mean()
             if "success" in ev.keys():
                 row["success_rate"] = ev["success"].float().mean()

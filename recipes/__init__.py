@@ -37,6 +37,11 @@ RECIPES: dict[str, tuple[str, str, dict]] = {
         "Success vs expert labels on FetchReach-v4: BC on growing demo sets against DAgger rounds (PNG).",
         {},
     ),
+    "dagger-pointmaze": (
+        "rlblocks.recipes.dagger_pointmaze",
+        "Compounding errors on PointMaze Medium: success vs expert labels for BC, DAgger, short-prefix BC (PNG).",
+        {},
+    ),
     "maxent-irl-gridworld": (
         "rlblocks.recipes.maxent_irl_gridworld",
         "Tabular MaxEnt IRL on the 4x7 cliff world; true vs recovered reward heatmaps (PNG).",

@@ -1,0 +1,58 @@
+"""dagger-pointmaze at a tiny budget, and the whole-success threshold (float32 0.95 against 95%)."""
+
+import csv
+
+import pytest
+import torch
+
+from rlblocks.imitation.dagger import labels_to_reach, reaches
+from rlblocks.recipes import RECIPES, dagger_pointmaze
+
+
+def test_reaches_counts_whole_successes():
+    rate = torch.tensor(19 / 20, dtype=torch.float32).item()  # 0.949999988...
+    assert rate < 0.95 and reaches(round(rate * 20), 20, 0.95)  # the float comparison would say no
+    assert not reaches(18, 20, 0.95)
+    assert reaches(19, 20, 0.95, reference=1.0) and not reaches(18, 20, 0.95, reference=1.0)
+    assert reaches(38, 50, 0.95, reference=0.8)  # 95% of an expert at 80%: 38 of 50
+    assert not reaches(37, 50, 0.95, reference=0.8)
+    with pytest.raises(ValueError, match="successes <= episodes"):
+        reaches(21, 20, 0.95)
+    with pytest.raises(ValueError, match="fractions"):
+        reaches(19, 20, 95)
+
+
+def test_labels_to_reach_reads_float32_rates():
+    rates = torch.tensor([0.5, 19 / 20, 1.0], dtype=torch.float32).tolist()
+    assert labels_to_reach([10, 20, 30], rates, 20, 0.95) == 20
+    assert labels_to_reach([10, 20, 30], rates, 20, 1.0) == 30
+    assert labels_to_reach([10, 20], rates[:2], 20, 1.0) is None
+    with pytest.raises(ValueError):
+        labels_to_reach([10], rates, 20, 0.95)  # lengths differ
+
+
+def test_recipe_runs_at_a_tiny_budget(tmp_path, capsys):
+    assert RECIPES["dagger-pointmaze"][0] == "rlblocks.recipes.dagger_pointmaze"
+    out = tmp_path / "run"
+    s = dagger_pointmaze.main(["--out-dir", str(out), "--bc-demos", "1,2", "--rounds", "2", "--frames-per-round",
+                               "20", "--prefix", "10", "--ablation-every", "1", "--bc-steps", "20", "--train-steps",
+                               "10", "--batch-size", "32", "--hidden", "16", "--eval-episodes", "4",
+                               "--max-steps", "60"])
+    assert 0.0 <= s["expert_success"] <= 1.0
+    assert s["bc"]["demos"] == [1, 2] and s["bc"]["labels"][0] < s["bc"]["labels"][1] <= 120
+    first = s["dagger"]["labels"][0]
+    assert s["dagger"]["labels"] == [first, first + 20, first + 40]  # round 0 (1 demo) then 20 labels a round
+    # the ablation: 10-frame prefixes of as many demos as it takes to reach DAgger's label counts
+    assert all(d <= a < d + 10 for a, d in zip(s["prefix"]["labels"], s["dagger"]["labels"][1:], strict=True))
+    assert len(s["prefix"]["labels"]) == 2 and s["prefix"]["demos"][0] >= (first + 20) // 10
+    assert all(0.0 <= x <= 1.0 for c in ("bc", "dagger", "prefix") for x in s[c]["success"])
+    with (out / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [r["bc/success_rate"] != "" for r in rows].count(True) == 2
+    assert [r["dagger/success_rate"] != "" for r in rows].count(True) == 3
+    assert (out / "success_vs_labels.png").stat().st_size > 5_000
+    assert "labels to 95% of the expert" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="overwrite"):  # the run folder is guarded
+        dagger_pointmaze.main(["--out-dir", str(out)])
+    with pytest.raises(SystemExit, match="increasing"):
+        dagger_pointmaze.main(["--out-dir", str(tmp_path / "b"), "--bc-demos", "4,2"])
