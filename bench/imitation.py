@@ -106,7 +106,8 @@ def average(curve: dict, seeds: int) -> list[tuple]:
 
 
 def to_target(rows, target=0.95):
-    return next((labels for _, labels, mean, _ in rows if mean >= target), None)
+    # rounded: a mean of float32 rates (19/20 = 0.949999988) must count as 95%
+    return next((labels for _, labels, mean, _ in rows if round(mean, 6) >= target), None)
 
 
 def irl_summary(args) -> str:
@@ -140,7 +141,7 @@ def report(args, bc, bc_trunc, dg, n_available, seconds) -> str:
     bc_need, dg_need = to_target(bc_rows), to_target(dg_rows)
     trunc_need = to_target(trunc_rows) if trunc_rows else None
     best_bc = max(bc_rows, key=lambda r: r[2])
-    met_bc = best_bc[2] >= 0.95
+    met_bc = round(best_bc[2], 6) >= 0.95
     met_dg = bc_need is not None and dg_need is not None and dg_need <= bc_need / 3
     source = args.dataset or f"a fresh recording (noise {args.noise})"
     lines += ["", f"- BC target (>= 95% over {args.eval_episodes} episodes): {'MET' if met_bc else 'SHORT'}; best "

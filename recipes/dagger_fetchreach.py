@@ -76,11 +76,6 @@ def _ints(text: str) -> list[int]:
     return [int(x) for x in text.split(",") if x.strip()]
 
 
-def labels_to_reach(labels, success, target: float):
-    """The fewest labels at which ``success >= target`` (None if never)."""
-    return next((n for n, s in zip(labels, success, strict=True) if s >= target), None)
-
-
 def plot_success(curves: dict, path: Path, *, target: float, title: str) -> Path:
     """Success vs expert labels, one marked line per method, log-scaled labels, the target as a dashed line."""
     import matplotlib
@@ -107,6 +102,14 @@ def plot_success(curves: dict, path: Path, *, target: float, title: str) -> Path
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def to_target(labels, success, episodes: int, target: float):
+    """The fewest labels whose success reaches ``target``, compared in whole successes over ``episodes`` (a float32
+    0.95 is 95%: :func:`rlblocks.imitation.dagger.labels_to_reach`); None if never or when nothing was evaluated."""
+    from rlblocks.imitation.dagger import labels_to_reach
+
+    return labels_to_reach(labels, success, episodes, target) if episodes > 0 else None
 
 
 def main(argv=None, prog: str = "dagger-fetchreach", defaults: dict | None = None) -> dict:
@@ -186,8 +189,8 @@ def main(argv=None, prog: str = "dagger-fetchreach", defaults: dict | None = Non
     seconds = time.perf_counter() - start
 
     summary = {"bc": bc, "dagger": dg, "seconds": seconds,
-               "bc_labels_to_target": labels_to_reach(bc["labels"], bc["success"], cfg.target),
-               "dagger_labels_to_target": labels_to_reach(dg["labels"], dg["success"], cfg.target)}
+               "bc_labels_to_target": to_target(bc["labels"], bc["success"], cfg.eval_episodes, cfg.target),
+               "dagger_labels_to_target": to_target(dg["labels"], dg["success"], cfg.eval_episodes, cfg.target)}
     curves = {"BC (growing demo sets)": (bc["labels"], bc["success"]),
               f"DAgger ({cfg.demos} demo(s) + {cfg.frames_per_round} labels/round)": (dg["labels"], dg["success"])}
     png = plot_success(curves, out / "success_vs_labels.png", target=cfg.target,

@@ -69,8 +69,11 @@ def test_dagger_recipe_tiny_records_its_own_demos(tmp_path):
 
 
 def test_labels_to_reach():
-    assert dagger_fetchreach.labels_to_reach([50, 60, 70], [0.2, 0.96, 0.9], 0.95) == 60
-    assert dagger_fetchreach.labels_to_reach([50, 60], [0.2, 0.5], 0.95) is None
+    assert dagger_fetchreach.to_target([50, 60, 70], [0.2, 0.96, 0.9], 100, 0.95) == 60
+    assert dagger_fetchreach.to_target([50, 60], [0.2, 0.5], 100, 0.95) is None
+    rate = torch.tensor(19 / 20, dtype=torch.float32).item()  # 0.949999988: 19 of 20 is 95%
+    assert dagger_fetchreach.to_target([50, 60], [0.5, rate], 20, 0.95) == 60
+    assert dagger_fetchreach.to_target([50, 60], [0.5, rate], 0, 0.95) is None
 
 
 def test_maxent_irl_recipe_tiny_meets_loose_targets(tmp_path):
