@@ -11,6 +11,7 @@ public ``loss_critic(td)`` and keyword-tensor calls (``dispatch``). :class:`Rein
 from __future__ import annotations
 
 import contextlib
+import math
 
 import torch
 from tensordict import TensorDictBase, is_tensor_collection
@@ -28,6 +29,9 @@ __all__ = ["PolicyGradientLossBase", "REDUCTIONS", "as_key_list"]
 
 _CRITIC_LOSSES = ("l1", "l2", "smooth_l1")
 REDUCTIONS = (None, "mean", "sum", "none")
+_INLINED_HOOKS = (  # TorchRL methods that the lean paths of forward replicate inline
+    "_log_weight", "_get_cur_log_prob", "_reduce_loss", "_standardize_advantage", "_weighted_loss_entropy",
+)  # fmt: skip
 
 
 def as_key_list(keys: NestedKey | list[NestedKey]) -> list[NestedKey]:
@@ -83,6 +87,9 @@ class PolicyGradientLossBase(TorchRLPPOLoss):
             clip_value=clip_value,
             **torchrl_options,
         )
+        # a subclass's override of one of them is called instead of the inline copy
+        cls = type(self)
+        self._overridden = frozenset(n for n in _INLINED_HOOKS if getattr(cls, n) is not getattr(TorchRLPPOLoss, n))
 
     def make_value_estimator(self, value_type=None, **hyperparams):
         """TorchRL's ``make_value_estimator`` (every estimator it offers: TD0, TD1, TDLambda, GAE, VTrace, MAGAE, or
@@ -127,16 +134,42 @@ class PolicyGradientLossBase(TorchRLPPOLoss):
             adv = td.get(k.advantage)
         return adv
 
-    def _check_finite(self, x: Tensor, key: NestedKey, fix: str) -> None:
-        if not bool(torch.isfinite(x).all()):
+    def _check_finite(self, x: Tensor, key: NestedKey, fix: str, total: Tensor | None = None) -> None:
+        """Raise a ValueError naming ``key`` and ``fix`` when ``x`` has a NaN or infinite entry. ``total``: its sum or
+        mean if already computed. A finite sum means finite entries, so only a non-finite one (NaN / inf, or an
+        overflow of finite entries) needs the entry-wise check."""
+        if total is None:
+            total = x.sum()
+        if not math.isfinite(total.item()) and not bool(torch.isfinite(x).all()):
             raise ValueError(f"the data's {key!r} has NaN or infinite entries: {fix}")
 
     def _ratio_terms(self, td: TensorDictBase, adv_shape: torch.Size):
         """``(log_weight, dist, kl_approx, log_is_weight)`` of TorchRL's PPO (composite actions summed over heads),
-        after checking that the action and the behaviour log-prob are in the data."""
-        self._require(td, "sample_log_prob", "build the actor with return_log_prob=True")
-        self._require(td, "action", "the behaviour action must be stored with the data")
-        return self._log_weight(td, adv_shape=adv_shape)
+        after checking that the action and the behaviour log-prob are in the data. ``kl_approx`` is None where it is
+        ``-log_weight`` (one action, no ``delay_actor``, no ``max_importance_ratio``: TorchRL's computation inline)."""
+        k = self.tensor_keys
+        if isinstance(k.sample_log_prob, list) or isinstance(k.action, list) or self.delay_actor or (
+            self.max_importance_ratio is not None or "_log_weight" in self._overridden
+            or "_get_cur_log_prob" in self._overridden
+        ):  # fmt: skip
+            self._require(td, "sample_log_prob", "build the actor with return_log_prob=True")
+            self._require(td, "action", "the behaviour action must be stored with the data")
+            return self._log_weight(td, adv_shape=adv_shape)
+        prev_log_prob = td.get(k.sample_log_prob, None, as_padded_tensor=True)
+        if prev_log_prob is None:
+            self._require(td, "sample_log_prob", "build the actor with return_log_prob=True")
+        action = td.get(k.action, None, as_padded_tensor=True)
+        if action is None:
+            self._require(td, "action", "the behaviour action must be stored with the data")
+        if prev_log_prob.requires_grad:
+            raise RuntimeError(f"tensordict stored {k.sample_log_prob} requires grad.")
+        dist = self._dist(td)
+        if isinstance(dist, CompositeDistribution):  # several heads under one key: TorchRL's general path
+            return self._log_weight(td, adv_shape=adv_shape)
+        if action.requires_grad:
+            raise RuntimeError(f"tensordict stored {k.action} requires grad.")
+        log_weight = (dist.log_prob(action) - prev_log_prob).unsqueeze(-1)
+        return log_weight, dist, None, None
 
     # ------------------------------------------------------------------ actor
     def _actor_params_context(self):
@@ -156,16 +189,19 @@ class PolicyGradientLossBase(TorchRLPPOLoss):
         with self._actor_params_context():
             return self.actor_network.get_dist(td)
 
-    def _entropy_terms(self, dist: D.Distribution, adv_shape: torch.Size) -> tuple[Tensor, TensorDictBase | None]:
-        """``(H, per_head)``: the entropy ``[*A, 1]`` (summed over heads) and, for a composite policy, TorchRL's
-        per-head entropies. Closed form when the distribution has one, else ``-log pi(a~|s)`` on
-        ``samples_mc_entropy`` samples (reparameterised when possible)."""
+    def _entropy_terms(
+        self, dist: D.Distribution, adv_shape: torch.Size, column: bool = True
+    ) -> tuple[Tensor, TensorDictBase | None]:
+        """``(H, per_head)``: the entropy ``[*A, 1]`` (summed over heads; ``[*A]`` for a single distribution with
+        ``column=False``) and, for a composite policy, TorchRL's per-head entropies. Closed form when the
+        distribution has one, else ``-log pi(a~|s)`` on ``samples_mc_entropy`` samples (reparameterised when
+        possible)."""
         if isinstance(dist, CompositeDistribution):
             per_head = self._get_entropy(dist, adv_shape=adv_shape)
             if is_tensor_collection(per_head):
                 return _sum_td_features(per_head), per_head
             return per_head, None
-        return entropy_column(dist, adv_shape, self.samples_mc_entropy), None
+        return entropy_column(dist, adv_shape, self.samples_mc_entropy, column), None
 
     # ------------------------------------------------------------------ critic
     def _critic_value(self, td: TensorDictBase, params=None) -> Tensor:
@@ -182,6 +218,18 @@ class PolicyGradientLossBase(TorchRLPPOLoss):
             )
         return as_column(value, td.batch_size, "the critic's output")
 
-    def _reduce(self, loss: Tensor, td: TensorDictBase) -> Tensor:
-        """TorchRL's reduction of a per-sample ``[*B, 1]`` loss: a scalar, or ``[*B]`` with ``reduction="none"``."""
+    def _has_loss_mask(self, td: TensorDictBase) -> bool:
+        """Whether the data holds one of the mask entries TorchRL's reduction reads (``loss_mask_key``)."""
+        for key in self._loss_mask_keys():
+            if td.get(key, None) is not None:
+                return True
+        return False
+
+    def _reduce(self, loss: Tensor, td: TensorDictBase, masked: bool | None = None) -> Tensor:
+        """TorchRL's reduction of a per-sample ``[*B, 1]`` loss: a scalar, or ``[*B]`` with ``reduction="none"``
+        (a plain mean when the data holds no mask entry; ``masked``: :meth:`_has_loss_mask`, if already known)."""
+        if self.reduction == "mean" and "_reduce_loss" not in self._overridden and not (
+            self._has_loss_mask(td) if masked is None else masked
+        ):
+            return loss.mean()
         return self._reduce_loss(loss, td).squeeze(-1)

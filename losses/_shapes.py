@@ -37,12 +37,14 @@ def as_column(x: Tensor, batch_shape: torch.Size, what: str) -> Tensor:
     return x
 
 
-def entropy_column(dist: D.Distribution, batch_shape: torch.Size, num_samples: int = 1) -> Tensor:
-    """``H[pi(.|s)]`` as ``[*B, 1]``: closed form when the distribution has one (Categorical, Normal), else
-    the Monte Carlo estimate ``-log pi(a~|s)`` (TanhNormal), reparameterised when possible."""
+def entropy_column(dist: D.Distribution, batch_shape: torch.Size, num_samples: int = 1, column: bool = True) -> Tensor:
+    """``H[pi(.|s)]`` as ``[*B, 1]`` (``[*B]`` with ``column=False``): closed form when the distribution has one
+    (Categorical, Normal), else the Monte Carlo estimate ``-log pi(a~|s)`` (TanhNormal), reparameterised when
+    possible."""
     try:
         ent = dist.entropy()
     except NotImplementedError:
         x = dist.rsample((num_samples,)) if dist.has_rsample else dist.sample((num_samples,))
         ent = -dist.log_prob(x).mean(0)
-    return sum_to_batch(ent, batch_shape, "entropy").unsqueeze(-1)
+    ent = sum_to_batch(ent, batch_shape, "entropy")
+    return ent.unsqueeze(-1) if column else ent

@@ -134,7 +134,7 @@ def _forward(loss: PolicyGradientLossBase, tensordict: TensorDictBase, actor: bo
             if log_weight.shape != advantage.shape:
                 _check_advantage_broadcast(advantage, log_weight)
             out["surrogate"] = loss._reduce_loss(log_weight.exp() * advantage, td, reduction="mean")
-            out["kl_approx"] = kl_approx.mean()
+            out["kl_approx"] = -log_weight.mean() if kl_approx is None else kl_approx.mean()
             out["entropy"] = loss._entropy_terms(dist, advantage.shape[:-1])[0].mean()
     if loss._has_critic:
         loss_critic, _, explained = loss.loss_critic(td)

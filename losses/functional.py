@@ -49,7 +49,11 @@ def likelihood_ratio(log_prob: Tensor, old_log_prob: Tensor) -> Tensor:
 
 
 def clipped_surrogate(
-    ratio: Tensor, advantage: Tensor, clip_epsilon: float | Tensor | tuple[float | Tensor, float | Tensor]
+    ratio: Tensor,
+    advantage: Tensor,
+    clip_epsilon: float | Tensor | tuple[float | Tensor, float | Tensor],
+    *,
+    negate: bool = False,
 ) -> tuple[Tensor, Tensor]:
     """PPO's clipped surrogate objective, per sample (Schulman et al. 2017, eq. 7).
 
@@ -63,10 +67,13 @@ def clipped_surrogate(
         advantage: ``A_t``, the same shape as ``ratio`` (treated as data: detach it if it carries a graph).
         clip_epsilon: ``eps`` in (0, 1) (the paper's default is 0.2), or ``(eps_low, eps_high)`` with
             ``0 <= eps_low < 1`` and ``eps_high >= 0``. Tensors (a loss's schedulable buffers) are not validated.
+        negate: return the loss ``-L^CLIP_t = max(r_t (-A_t), clip(r_t) (-A_t))`` instead (the same numbers as
+            negating the objective, with the sign flip on the advantage: no extra step in the backward pass).
 
     Returns:
-        ``(objective, clipped)``: the per-sample objective (shape of ``ratio``) and a boolean mask of the
-        samples whose ratio lies outside the clip range (its mean is the usual ``clip_fraction``).
+        ``(objective, clipped)``: the per-sample objective (shape of ``ratio``; its negative with ``negate``) and
+        a boolean mask of the samples whose ratio lies outside the clip range (its mean is the usual
+        ``clip_fraction``).
     """
     _same_shape("ratio", ratio, "advantage", advantage)
     if isinstance(clip_epsilon, (tuple, list)):
@@ -84,8 +91,12 @@ def clipped_surrogate(
     if isinstance(low, Tensor) or isinstance(high, Tensor):  # clamp takes two tensors or two numbers
         low, high = (torch.as_tensor(e, dtype=ratio.dtype, device=ratio.device) for e in (low, high))
     clipped_ratio = ratio.clamp(1.0 - low, 1.0 + high)
-    objective = torch.minimum(ratio * advantage, clipped_ratio * advantage)
-    return objective, (clipped_ratio != ratio).detach()
+    if negate:  # -min(x, y) = max(-x, -y), and r (-A) = -(r A) exactly
+        advantage = -advantage
+        objective = torch.maximum(ratio * advantage, clipped_ratio * advantage)
+    else:
+        objective = torch.minimum(ratio * advantage, clipped_ratio * advantage)
+    return objective, clipped_ratio != ratio  # a comparison: no graph
 
 
 def reward_to_go(reward: Tensor, done: Tensor, gamma: float, *, time_dim: int = -2) -> Tensor:

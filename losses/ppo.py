@@ -148,6 +148,7 @@ class PPOLoss(PolicyGradientLossBase):
         else:
             self.register_buffer("clip_epsilon", torch.tensor(float(clip_epsilon), device=buffer_device))
         self.check_finite = bool(check_finite)
+        self._coefficient_views = None  # see _coefficients
 
     def __setattr__(self, name: str, value) -> None:
         # scheduling the other flavour of clip threshold would add an attribute that the clipping never reads
@@ -190,54 +191,115 @@ class PPOLoss(PolicyGradientLossBase):
     def out_keys(self, values):
         self._out_keys = values
 
-    @dispatch
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        td = tensordict.clone(False)
-        from_estimator = td.get(self.tensor_keys.advantage, None) is None
-        advantage = self._advantage(td)
+    def __getstate__(self):
+        state = super().__getstate__()
+        state["_coefficient_views"] = None  # views of this loss's buffers: a copy (deepcopy, pickle) makes its own
+        return state
+
+    def _coefficients(self) -> tuple[float, float, float] | tuple[Tensor, Tensor, Tensor]:
+        """``(eps_low, eps_high, entropy_coeff)``: for CPU buffers, python floats read through NumPy views of their
+        memory (always current: scheduling, ``load_state_dict`` and in-place writes land there; a replaced tensor
+        gets a new view), so that the clipping spends no tensor arithmetic on them; else (CUDA, ``torch.compile``,
+        dtypes NumPy lacks) the buffers themselves, read without a device sync."""
+        b = self._buffers
+        if self._asymmetric_clip:
+            buffers = (b["clip_epsilon_low"], b["clip_epsilon_high"], b["entropy_coeff"])
+        else:
+            buffers = (b["clip_epsilon"], b["clip_epsilon"], b["entropy_coeff"])
+        if torch.compiler.is_compiling():
+            return buffers
+        low, high, coeff = buffers
+        key = (id(low), low.data_ptr(), id(high), high.data_ptr(), id(coeff), coeff.data_ptr())
+        cached = self._coefficient_views  # (key, the buffers, kept alive so that their ids stay theirs, views)
+        if cached is None or cached[0] != key:
+            views = None
+            if all(t.device.type == "cpu" for t in buffers):
+                try:
+                    views = tuple(t.detach().numpy() for t in buffers)
+                except TypeError:  # a dtype NumPy lacks (bfloat16)
+                    pass
+            cached = self._coefficient_views = (key, buffers, views)
+        views = cached[2]
+        return buffers if views is None else (float(views[0]), float(views[1]), float(views[2]))
+
+    def _prepared_advantage(self, advantage: Tensor, td: TensorDictBase, update_norm: bool) -> Tensor:
+        """The advantage after ``check_finite`` and TorchRL's normalisation. Plain batch standardisation (no
+        ``advantage_norm``, exclude dims or ``"shifted_valid"`` mask) runs inline: its mean is the finiteness check."""
+        plain = (
+            self.normalize_advantage and self.advantage_norm is None and not self.normalize_advantage_exclude_dims
+            and 1 < advantage.numel() == td.batch_size.numel() and td.get("shifted_valid", None) is None
+            and "_standardize_advantage" not in self._overridden
+        )  # fmt: skip
+        mean = advantage.mean() if plain else None
         if self.check_finite:
             self._check_finite(
                 advantage, self.tensor_keys.advantage,
                 "check the value estimator, the critic's outputs and the rewards (e.g. a NaN reward or observation)",
+                total=mean,
             )  # fmt: skip
-        advantage = self._maybe_normalize_advantage(advantage.detach(), td, update_norm=from_estimator)
+        if not plain:
+            return self._maybe_normalize_advantage(advantage, td, update_norm=update_norm)
+        eps = torch.finfo(torch.float).resolution if advantage.dtype.is_floating_point else 1e-6  # TorchRL's
+        return (advantage - mean).div_(advantage.std().clamp_min_(eps))  # in place on temporaries: data, no graph
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        td = tensordict.clone(False)
+        advantage = td.get(self.tensor_keys.advantage, None)
+        from_estimator = advantage is None
+        if from_estimator:
+            advantage = self._advantage(td)
+        if advantage.requires_grad:
+            advantage = advantage.detach()
+        advantage = self._prepared_advantage(advantage, td, from_estimator)
         log_weight, dist, kl_approx, log_is_weight = self._ratio_terms(td, advantage.shape[:-1])
         if advantage.shape != log_weight.shape:  # per-token log-weights, or a flat [B] advantage (TorchRL's error)
             advantage = _broadcast_advantage_to_log_weight(advantage, log_weight)
             _check_advantage_broadcast(advantage, log_weight)
+        eps_low, eps_high, entropy_coeff = self._coefficients()
+        masked = self._has_loss_mask(td)
         # the clip acts on log_weight (against the proximal policy); the surrogate is weighted by the behaviour
         # ratio exp(log_weight + log_is_weight): a positive factor, which commutes with the min of the clip
         ratio = log_weight.exp()
-        objective, clipped = clipped_surrogate(ratio, advantage, self._clip_epsilons)
-        log_behaviour_weight = log_weight
+        loss_objective, clipped = clipped_surrogate(ratio, advantage, (eps_low, eps_high), negate=True)
         if log_is_weight is not None:
-            objective = objective * log_is_weight.exp()
-            log_behaviour_weight = log_weight + log_is_weight
-            ratio = log_behaviour_weight.exp()
-        out = {"loss_objective": -objective, "clip_fraction": clipped.to(log_weight.dtype).mean()}
+            loss_objective = loss_objective * log_is_weight.exp()
+            ratio = (log_weight + log_is_weight).exp()
+        # the None placeholders keep TorchRL's key order; the no_grad block below fills them
+        out = {"loss_objective": self._reduce(loss_objective, td, masked), "clip_fraction": None}
         if self.entropy_bonus:
-            entropy, per_head = self._entropy_terms(dist, advantage.shape[:-1])
+            # only means of the entropy are taken (reduction "mean", no mask): it can stay [*B]
+            entropy, per_head = self._entropy_terms(dist, advantage.shape[:-1], masked or self.reduction != "mean")
             if per_head is not None:
                 out["composite_entropy"] = per_head.detach()
-            out["entropy"] = entropy.detach().mean()
-            out["loss_entropy"] = self._weighted_loss_entropy(entropy if per_head is None else per_head)
+            out["entropy"] = None
+            inline = per_head is None and self._entropy_coeff_map is None
+            if inline and "_weighted_loss_entropy" not in self._overridden:
+                loss_entropy = entropy * -entropy_coeff  # TorchRL's -entropy_coeff * entropy
+            else:
+                loss_entropy = self._weighted_loss_entropy(entropy if per_head is None else per_head)
+            out["loss_entropy"] = self._reduce(loss_entropy, td, masked)
         if self._has_critic:
             loss_critic, value_clip_fraction, explained_variance = self.loss_critic(td)
-            out["loss_critic"] = loss_critic
+            out["loss_critic"] = self._reduce(loss_critic, td, masked)
             if value_clip_fraction is not None:
                 out["value_clip_fraction"] = value_clip_fraction
             if explained_variance is not None:
                 out["explained_variance"] = explained_variance
-        with torch.no_grad():
-            lw = log_behaviour_weight.detach().squeeze(-1)  # ESS = (sum w)^2 / sum w^2, in log space, over the batch
-            out["ESS"] = (2 * lw.logsumexp(0) - (2 * lw).logsumexp(0)).exp() / log_weight.shape[0]
-            out["kl_approx"] = kl_approx.detach().mean()
-            ratio = ratio.detach()
-            out["max_ratio"], out["mean_ratio"] = ratio.max(), ratio.mean()
-        for key in ("loss_objective", "loss_entropy", "loss_critic"):
-            if key in out:
-                out[key] = self._reduce(out[key], td)
-        out = TensorDict(out)
+        with torch.no_grad():  # the detached diagnostics, in one pass over the ratios
+            out["clip_fraction"] = torch.mean(clipped, dtype=log_weight.dtype)
+            if self.entropy_bonus:
+                out["entropy"] = entropy.mean()
+            # ESS = (sum r)^2 / (B sum r^2) over the batch = 1 / (1 + Var[r / mean r]) (the ratios over dim 0)
+            mean_ratio = ratio.mean()
+            if ratio.dim() == 2:  # [B, 1]: the batch mean is the mean ratio
+                var = torch.var(ratio / mean_ratio, (0, 1), correction=0)
+            else:
+                var = torch.var(ratio / ratio.mean(0, keepdim=True), 0, correction=0).squeeze(-1)
+            out["ESS"] = var.add_(1).reciprocal_()
+            out["kl_approx"] = log_weight.mean().neg_() if kl_approx is None else kl_approx.mean()
+            out["max_ratio"], out["mean_ratio"] = ratio.max(), mean_ratio
+        out = TensorDict(out, batch_size=[])
         self._clear_weakrefs(
             td, out, "actor_network_params", "critic_network_params",
             "target_actor_network_params", "target_critic_network_params",
