@@ -4,7 +4,8 @@
 ``ReinforceLoss`` (Williams 1992), ``PPOLoss`` (Schulman et al. 2017), ``TRPOLoss`` (Schulman et al. 2015) and
 ``NPGLoss`` (Kakade 2001) build on TorchRL's PPO loss base: ``PPOLoss`` and ``ReinforceLoss`` are drop-ins for
 TorchRL's ``ClipPPOLoss`` and ``ReinforceLoss`` (constructor, keys, outputs, composite actions, keyword calls), and
-all four read TorchRL's keys and value estimators, so they swap with TorchRL's losses in the same loop.
+all four read TorchRL's keys and value estimators, so they swap with TorchRL's losses in the same loop. TRPO and
+NPG share their base, ``TrustRegionLoss`` (:mod:`.trust_region`). ``FittedQLoss`` is fitted Q-iteration's loss.
 """
 
 from . import functional, natural_gradient
@@ -13,6 +14,7 @@ from .npg import NPGLoss
 from .ppo import PPOLoss
 from .reinforce import ReinforceLoss
 from .trpo import TRPOLoss
+from .trust_region import TrustRegionLoss
 
 __all__ = [
     "FittedQLoss",
@@ -22,6 +24,7 @@ __all__ = [
     "PPOLoss",
     "ReinforceLoss",
     "TRPOLoss",
+    "TrustRegionLoss",
     "functional",
     "natural_gradient",
 ]

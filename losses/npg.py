@@ -7,29 +7,25 @@ The direction is TRPO's, ``s = (F + damping I)^{-1} g`` (:mod:`rlblocks.losses.n
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, dispatch
+from tensordict.nn import TensorDictModule
 
-from ._base import PolicyGradientLossBase
-from ._trust_region import _DOC_COMMON, _critic_loss, _forward, _NaturalGradientProblem, _out_keys, _validate
+from .trust_region import NaturalGradientProblem, TrustRegionLoss
 
 __all__ = ["NPGLoss"]
 
 
-class NPGLoss(PolicyGradientLossBase):
+class NPGLoss(TrustRegionLoss):
     """The natural policy gradient (Kakade 2001) with the normalised step of Rajeswaran et al. (2017, Alg. 1).
 
     :meth:`step` computes ``s = CG(F + damping I, g)`` as :class:`~rlblocks.losses.TRPOLoss` does and moves the actor by
     ``Delta theta = sqrt(step_size / (g^T s)) s``, so that ``Delta theta^T (F + damping I) Delta theta`` equals
     ``step_size`` when CG has converged; no line search. On a NaN anywhere the parameters are restored bit
     for bit. Returns ``kl`` and ``improvement`` measured after the step, ``accepted``, ``step_norm``,
-    ``cg_residual``, ``cg_iterations`` and ``surrogate``. :meth:`forward` is :class:`~rlblocks.losses.TRPOLoss`'s.
+    ``cg_residual``, ``cg_iterations`` and ``surrogate``. :meth:`forward` is the base's, as TRPO's.
 
     Keyword Args (besides those below):
         step_size: the normalised step ``delta`` (0.01, the default of the authors' mjrl code).
     """
-
-    __doc__ += _DOC_COMMON
 
     def __init__(
         self,
@@ -49,10 +45,14 @@ class NPGLoss(PolicyGradientLossBase):
         device: torch.device | str | None = None,
         separate_losses: bool = False,
     ) -> None:
-        _validate("step_size", step_size, damping, cg_iters, cg_residual_tol, kl_samples)
+        self.check_radius("step_size", step_size)
         super().__init__(
             actor_network,
             critic_network,
+            damping=damping,
+            cg_iters=cg_iters,
+            cg_residual_tol=cg_residual_tol,
+            kl_samples=kl_samples,
             critic_coeff=critic_coeff,
             loss_critic_type=loss_critic_type,
             normalize_advantage=normalize_advantage,
@@ -61,47 +61,25 @@ class NPGLoss(PolicyGradientLossBase):
             device=device,
             separate_losses=separate_losses,
         )
-        self.step_size, self.damping = float(step_size), float(damping)
-        self.cg_iters, self.cg_residual_tol = int(cg_iters), float(cg_residual_tol)
-        self.kl_samples = int(kl_samples)
+        self.step_size = float(step_size)
 
-    @property
-    def out_keys(self):
-        return _out_keys(self)
-
-    @out_keys.setter
-    def out_keys(self, values):
-        self._out_keys = values
-
-    critic_loss = _critic_loss
-
-    @dispatch
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        return _forward(self, tensordict)
-
-    def step(self, tensordict: TensorDictBase) -> TensorDict:
-        """One normalised natural-gradient update of the actor's parameters, in place; returns the diagnostics."""
-        prob = _NaturalGradientProblem(self, tensordict.clone(False), self.kl_samples)
-        surrogate0, g, s, _, cg = prob.direction()
+    def take_step(
+        self, problem: NaturalGradientProblem, surrogate0: torch.Tensor, g: torch.Tensor, s: torch.Tensor,
+        shs: torch.Tensor,
+    ) -> tuple[dict[str, torch.Tensor], bool]:  # fmt: skip
+        """The normalised step ``sqrt(step_size / g^T s) s``, accepted when the surrogate and KL after it are finite."""
         gs = g.dot(s)
         nan = torch.full((), float("nan"), dtype=g.dtype, device=g.device)
         kl, improvement, step_norm, accepted = nan, nan, nan, False
         if bool(torch.isfinite(s).all()) and bool(torch.isfinite(gs)) and bool(gs > 0):
             step = (self.step_size / gs).sqrt() * s
-            surrogate, kl = prob.evaluate(step)
+            surrogate, kl = problem.evaluate(step)
             improvement, step_norm = surrogate - surrogate0, step.norm()
             accepted = bool(torch.isfinite(surrogate)) and bool(torch.isfinite(kl))
-        if not accepted:
-            prob.snapshot.restore()
-        return TensorDict(
-            {
-                "kl": kl,
-                "improvement": improvement,
-                "accepted": torch.tensor(accepted, device=g.device),
-                "step_norm": step_norm,
-                "cg_residual": nan if cg is None else cg.residual.detach(),
-                "cg_iterations": torch.tensor(0 if cg is None else cg.iterations, device=g.device),
-                "surrogate": surrogate0,
-            },
-            batch_size=[],
-        )
+        metrics = {
+            "kl": kl,
+            "improvement": improvement,
+            "accepted": torch.tensor(accepted, device=g.device),
+            "step_norm": step_norm,
+        }
+        return metrics, accepted

@@ -12,17 +12,15 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, dispatch
+from tensordict.nn import TensorDictModule
 
-from ._base import PolicyGradientLossBase
-from ._trust_region import _DOC_COMMON, _critic_loss, _forward, _NaturalGradientProblem, _out_keys, _validate
 from .natural_gradient import backtracking_line_search
+from .trust_region import NaturalGradientProblem, TrustRegionLoss
 
 __all__ = ["TRPOLoss"]
 
 
-class TRPOLoss(PolicyGradientLossBase):
+class TRPOLoss(TrustRegionLoss):
     """TRPO: ``max_theta L(theta)`` subject to ``mean_s KL(pi_old(.|s) || pi_theta(.|s)) <= delta``.
 
     :meth:`step` does one constrained update (Schulman et al. 2015, sec. 6 and appendix C): ``g = grad L``,
@@ -53,8 +51,6 @@ class TRPOLoss(PolicyGradientLossBase):
             ``"mean"``, ``kl_direction="new_old"`` and ``damped_step_size=True`` the step is sb3-contrib's.
     """
 
-    __doc__ += _DOC_COMMON
-
     def __init__(
         self,
         actor_network: TensorDictModule,
@@ -78,7 +74,7 @@ class TRPOLoss(PolicyGradientLossBase):
         device: torch.device | str | None = None,
         separate_losses: bool = False,
     ) -> None:
-        _validate("delta", delta, damping, cg_iters, cg_residual_tol, kl_samples)
+        self.check_radius("delta", delta)
         if not 0.0 < backtrack_ratio < 1.0:
             raise ValueError(f"backtrack_ratio must lie in (0, 1) (default 0.8); got {backtrack_ratio}")
         if kl_direction not in ("old_new", "new_old"):
@@ -92,6 +88,10 @@ class TRPOLoss(PolicyGradientLossBase):
         super().__init__(
             actor_network,
             critic_network,
+            damping=damping,
+            cg_iters=cg_iters,
+            cg_residual_tol=cg_residual_tol,
+            kl_samples=kl_samples,
             critic_coeff=critic_coeff,
             loss_critic_type=loss_critic_type,
             normalize_advantage=normalize_advantage,
@@ -100,31 +100,16 @@ class TRPOLoss(PolicyGradientLossBase):
             device=device,
             separate_losses=separate_losses,
         )
-        self.delta, self.damping = float(delta), float(damping)
-        self.cg_iters, self.cg_residual_tol = int(cg_iters), float(cg_residual_tol)
+        self.delta = float(delta)
         self.backtrack_ratio, self.max_backtracks = float(backtrack_ratio), int(max_backtracks)
-        self.kl_samples = int(kl_samples)
         self.damped_step_size = bool(damped_step_size)
         self.kl_direction, self.kl_action_reduction = kl_direction, kl_action_reduction
 
-    @property
-    def out_keys(self):
-        return _out_keys(self)
-
-    @out_keys.setter
-    def out_keys(self, values):
-        self._out_keys = values
-
-    @dispatch
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        return _forward(self, tensordict)
-
-    critic_loss = _critic_loss
-
-    def step(self, tensordict: TensorDictBase) -> TensorDict:
-        """One trust-region update of the actor's parameters, in place; returns the diagnostics."""
-        prob = _NaturalGradientProblem(self, tensordict.clone(False), self.kl_samples)
-        surrogate0, g, s, shs, cg = prob.direction()
+    def take_step(
+        self, problem: NaturalGradientProblem, surrogate0: torch.Tensor, g: torch.Tensor, s: torch.Tensor,
+        shs: torch.Tensor,
+    ) -> tuple[dict[str, torch.Tensor], bool]:  # fmt: skip
+        """The full step to the quadratic model's trust-region boundary, backtracked until the exact KL holds."""
         nan = torch.full((), float("nan"), dtype=g.dtype, device=g.device)
         kl, improvement, expected, backtracks, fraction, accepted = nan, nan, nan, 0, 0.0, False
         if self.damped_step_size:
@@ -134,7 +119,7 @@ class TRPOLoss(PolicyGradientLossBase):
             expected = g.dot(full_step)
 
             def gain_and_kl(step: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-                surrogate, kl = prob.evaluate(step)
+                surrogate, kl = problem.evaluate(step)
                 return surrogate - surrogate0, kl
 
             result = backtracking_line_search(
@@ -147,20 +132,13 @@ class TRPOLoss(PolicyGradientLossBase):
             kl, improvement, backtracks = result.kl, result.improvement, result.backtracks
             fraction, accepted = result.fraction, result.accepted
             if accepted:
-                prob.snapshot.move(result.step)
-        if not accepted:
-            prob.snapshot.restore()
-        return TensorDict(
-            {
-                "kl": kl,
-                "improvement": improvement,
-                "expected_improvement": expected.detach(),
-                "backtracks": torch.tensor(backtracks, device=g.device),
-                "accepted": torch.tensor(accepted, device=g.device),
-                "step_fraction": torch.tensor(fraction, dtype=g.dtype, device=g.device),
-                "cg_residual": nan if cg is None else cg.residual.detach(),
-                "cg_iterations": torch.tensor(0 if cg is None else cg.iterations, device=g.device),
-                "surrogate": surrogate0,
-            },
-            batch_size=[],
-        )
+                problem.snapshot.move(result.step)
+        metrics = {
+            "kl": kl,
+            "improvement": improvement,
+            "expected_improvement": expected.detach(),
+            "backtracks": torch.tensor(backtracks, device=g.device),
+            "accepted": torch.tensor(accepted, device=g.device),
+            "step_fraction": torch.tensor(fraction, dtype=g.dtype, device=g.device),
+        }
+        return metrics, accepted

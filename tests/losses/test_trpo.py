@@ -13,7 +13,7 @@ from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, TruncatedNormal
 
 from rlblocks.losses import NPGLoss, TRPOLoss
-from rlblocks.losses._trust_region import _NaturalGradientProblem
+from rlblocks.losses.trust_region import NaturalGradientProblem
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
@@ -103,7 +103,7 @@ def test_trpo_damped_step_size_scales_the_full_step_by_the_damped_curvature(buil
     for damped in (False, True):
         clone = copy.deepcopy(actor)
         loss = TRPOLoss(clone, damping=0.5, damped_step_size=damped)
-        dirs[damped] = _NaturalGradientProblem(loss, td.clone(False), loss.kl_samples).direction()
+        dirs[damped] = NaturalGradientProblem(loss, td.clone(False), loss.kl_samples).direction()
         infos[damped] = loss.step(td)
     _, _, s, shs, _ = dirs[False]
     ratio = infos[True]["expected_improvement"] / infos[False]["expected_improvement"]
