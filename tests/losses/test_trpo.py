@@ -114,6 +114,7 @@ def test_trpo_damped_step_size_scales_the_full_step_by_the_damped_curvature(buil
 def test_trpo_kl_direction_checks_and_reports_the_chosen_kl(builders):
     """The reported kl is KL(old || new) or KL(new || old), recomputed here with torch.distributions on the actor's
     distributions before and after the step, and it is within the trust region."""
+    torch.manual_seed(0)  # a fixed problem on which the two KLs differ (a rare unseeded actor makes them ~equal)
     actor = builders["actor"]("normal")
     td = builders["batch"](actor, n=256)
     gaps = []
