@@ -34,9 +34,9 @@ from pathlib import Path
 import torch
 
 from rlblocks.envs.goal_env import make_goal_env
-from rlblocks.imitation import dagger, fetch_reach_expert, load_lerobot, train_bc
-from rlblocks.recipes.bc_fetchreach import make_actor, success_of
-from rlblocks.recipes.record import KEY_MAP, record_demos
+from rlblocks.imitation import GOAL_ENV_KEY_MAP as KEY_MAP
+from rlblocks.imitation import bc_actor as make_actor
+from rlblocks.imitation import dagger, fetch_reach_expert, load_lerobot, record_demos, success_of, train_bc
 
 HEADING = "## Imitation (issue 4)"
 BEGIN, END = "<!-- bench/imitation.py output: begin -->", "<!-- bench/imitation.py output: end -->"

@@ -1,7 +1,9 @@
-"""rlblocks.imitation: LeRobot datasets as TorchRL replay buffers, behavioural cloning, DAgger, experts."""
+"""rlblocks.imitation: LeRobot datasets as TorchRL replay buffers, behavioural cloning, DAgger, experts and their
+demonstrations, maximum-entropy IRL."""
 
-from .bc import BCLoss, bc_nll, train_bc
+from .bc import BCLoss, bc_actor, bc_nll, success_of, train_bc
 from .dagger import MixturePolicy, aggregate, beta_schedule, dagger, evaluate_policy
+from .demos import GOAL_ENV_KEY_MAP, check_record_flags, goal_env_expert, record_demos, robot_type_of
 from .experts import FetchReachController, MazePDController, fetch_reach_expert, maze_next_cells, pointmaze_expert
 from .lerobot import (
     LeRobotFormatError,
@@ -40,6 +42,13 @@ __all__ = [
     "ppo_update",
     "projected_ascent_step",
     "BCLoss",
+    "GOAL_ENV_KEY_MAP",
+    "bc_actor",
+    "check_record_flags",
+    "goal_env_expert",
+    "record_demos",
+    "robot_type_of",
+    "success_of",
     "FetchReachController",
     "LeRobotFormatError",
     "LeRobotMeta",

@@ -26,7 +26,7 @@ from torchrl.objectives import LossModule
 from torchrl.objectives.utils import distance_loss
 from tqdm.auto import tqdm
 
-__all__ = ["BCLoss", "bc_nll", "train_bc"]
+__all__ = ["BCLoss", "bc_actor", "bc_nll", "success_of", "train_bc"]
 
 _LOSS_TYPES = ("auto", "nll", "mse", "l2", "l1", "smooth_l1")
 
@@ -243,3 +243,21 @@ def train_bc(policy: TensorDictModule, data: ReplayBuffer | TensorDictBase, *, s
             bar.set_postfix(loss=f"{float(row['loss']):.4g}", refresh=False)
     policy.train(was_training)
     return torch.stack(rows).cpu()
+
+
+def bc_actor(obs_dim: int, act_dim: int, hidden: int, device: str = "cpu") -> TensorDictModule:
+    """A deterministic MLP actor ``observation -> action`` in ``[-1, 1]`` (two ReLU layers, tanh output)."""
+    from torchrl.modules import MLP
+
+    net = torch.nn.Sequential(MLP(in_features=obs_dim, out_features=act_dim, num_cells=[hidden, hidden],
+                                  activation_class=torch.nn.ReLU), torch.nn.Tanh())
+    return TensorDictModule(net, in_keys=["observation"], out_keys=["action"]).to(device)
+
+
+def success_of(env, policy, episodes: int, max_steps: int) -> dict:
+    """Success rate and mean return of ``policy`` over ``episodes`` episodes (deterministic actions)."""
+    from .dagger import evaluate_policy  # dagger builds on this module
+
+    ev = evaluate_policy(env, policy, episodes=episodes, max_steps=max_steps)
+    success = ev["success"].float().mean().item() if "success" in ev.keys() else float("nan")
+    return {"success_rate": success, "eval_return": ev["return"].float().mean().item()}

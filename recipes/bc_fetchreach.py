@@ -4,7 +4,8 @@ Loads a LeRobot dataset (``observation.state`` = observation ++ desired_goal, 13
 ``load_lerobot`` as a TorchRL replay buffer, fits a deterministic MLP actor by regression on the expert actions
 (``BCLoss`` through ``train_bc``), and rolls it out on FetchReach-v4 (``evaluate_policy``) to count the episodes
 whose last step is within 5 cm of the goal. Without ``--dataset`` (or when the folder is missing) it first records
-one with the scripted expert (the ``record`` recipe) into the output folder. Logs the loss to CSV, plots it.
+one with the scripted expert (``record_demos``, as the ``record`` recipe does) into the output folder. Logs the loss
+to CSV, plots it.
 
     rlblocks run bc-fetchreach --dataset outputs/record/reach --demos 5 --eval-episodes 100
 """
@@ -21,14 +22,13 @@ from tqdm import tqdm
 from rlblocks.recipes._config import flag, parse_config, registered_env, valid_device
 from rlblocks.recipes.common import (
     RunDir,
-    find_dataset,
+    ensure_dataset,
     load_checkpoint,
     plot_learning_curve,
     recipe_name,
     save_checkpoint,
     seed_everything,
 )
-from rlblocks.recipes.record import KEY_MAP, record_demos
 
 
 @dataclass
@@ -53,49 +53,6 @@ class Config:
     overwrite: bool = flag(False, "replace the run in --out-dir (only the files this recipe writes)")
 
 
-def make_actor(obs_dim: int, act_dim: int, hidden: int, device: str = "cpu"):
-    """A deterministic MLP actor ``observation -> action`` in ``[-1, 1]`` (two ReLU layers, tanh output)."""
-    from tensordict.nn import TensorDictModule
-    from torchrl.modules import MLP
-
-    net = torch.nn.Sequential(MLP(in_features=obs_dim, out_features=act_dim, num_cells=[hidden, hidden],
-                                  activation_class=torch.nn.ReLU), torch.nn.Tanh())
-    return TensorDictModule(net, in_keys=["observation"], out_keys=["action"]).to(device)
-
-
-def ensure_dataset(dataset: str, out: Path, *, episodes: int, noise: float, env_id: str, seed: int,
-                   run: RunDir | None = None) -> Path:
-    """``dataset`` (or ``out/demos``) if it holds the described demonstrations, else a fresh expert recording there
-    (only into a missing or empty folder; see :func:`find_dataset`). ``run``: the run folder that notes what it
-    recorded (opened before recording)."""
-    settings = {"env": env_id, "noise": noise, "seed": seed}
-    root, present = find_dataset(dataset, out, episodes=episodes, settings=settings, robot_type=robot_of(env_id),
-                                 recorded=run.recorded() if run is not None else None,
-                                 replacing=run is not None and run.overwrite)
-    if run is not None:
-        run.open()
-    if not present:
-        print(f"no LeRobot dataset at {root}: recording {episodes} expert episodes there")
-        record_demos(root, env_id=env_id, episodes=episodes, noise=noise, seed=seed + 10_000)
-        if run is not None:
-            run.note_recording(root, settings)
-    return root
-
-
-def robot_of(env_id: str) -> str:
-    """The ``robot_type`` the record recipe stores for ``env_id``."""
-    return "fetch" if "Fetch" in env_id else "point"
-
-
-def success_of(env, policy, episodes: int, max_steps: int) -> dict:
-    """Success rate and mean return of ``policy`` over ``episodes`` episodes (deterministic actions)."""
-    from rlblocks.imitation import evaluate_policy
-
-    ev = evaluate_policy(env, policy, episodes=episodes, max_steps=max_steps)
-    success = ev["success"].float().mean().item() if "success" in ev.keys() else float("nan")
-    return {"success_rate": success, "eval_return": ev["return"].float().mean().item()}
-
-
 def main(argv=None, prog: str = "bc-fetchreach", defaults: dict | None = None) -> dict:
     cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
     out = Path(cfg.out_dir)
@@ -112,12 +69,12 @@ def main(argv=None, prog: str = "bc-fetchreach", defaults: dict | None = None) -
     from torchrl.record.loggers import CSVLogger
 
     from rlblocks.envs.goal_env import make_goal_env
-    from rlblocks.imitation import load_lerobot, train_bc
+    from rlblocks.imitation import GOAL_ENV_KEY_MAP, bc_actor, load_lerobot, success_of, train_bc
 
     episodes = range(cfg.demos) if cfg.demos else None
-    buffer = load_lerobot(root, key_map=KEY_MAP, episodes=episodes, device=cfg.device)
+    buffer = load_lerobot(root, key_map=GOAL_ENV_KEY_MAP, episodes=episodes, device=cfg.device)
     data = buffer[:]
-    actor = make_actor(data["observation"].shape[-1], data["action"].shape[-1], cfg.hidden, cfg.device)
+    actor = bc_actor(data["observation"].shape[-1], data["action"].shape[-1], cfg.hidden, cfg.device)
     n_demos = len(buffer.meta.episodes)
     print(f"{prog}: {n_demos} demonstrations, {len(buffer)} expert labels from {root}")
 

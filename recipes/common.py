@@ -19,7 +19,8 @@ import torch
 
 __all__ = [
     "seed_everything", "save_checkpoint", "load_checkpoint", "plot_learning_curve", "RUN_MARKER", "RunDir",
-    "run_config", "recipe_name", "default_out_dir", "demo_folder", "check_demos", "find_dataset", "orthogonal_init_",
+    "run_config", "recipe_name", "default_out_dir", "demo_folder", "check_demos", "find_dataset", "ensure_dataset",
+    "orthogonal_init_",
     "collection_policy", "make_adam", "MetricsCSV",
 ]
 
@@ -398,3 +399,24 @@ def find_dataset(dataset: str, out: Path, *, episodes: int, settings: dict, robo
         return root, False
     check_demos(root, robot_type=robot_type, episodes=episodes, settings=settings, recorded=recorded, fix=fix)
     return root, True
+
+
+def ensure_dataset(dataset: str, out: Path, *, episodes: int, noise: float, env_id: str, seed: int,
+                   run: RunDir | None = None) -> Path:
+    """``dataset`` (or ``out/demos``) if it holds the described demonstrations, else a fresh expert recording there
+    (:func:`rlblocks.imitation.demos.record_demos`, only into a missing or empty folder; see :func:`find_dataset`).
+    ``run``: the run folder that notes what it recorded (opened before recording)."""
+    from rlblocks.imitation.demos import record_demos, robot_type_of
+
+    settings = {"env": env_id, "noise": noise, "seed": seed}
+    root, present = find_dataset(dataset, out, episodes=episodes, settings=settings, robot_type=robot_type_of(env_id),
+                                 recorded=run.recorded() if run is not None else None,
+                                 replacing=run is not None and run.overwrite)
+    if run is not None:
+        run.open()
+    if not present:
+        print(f"no LeRobot dataset at {root}: recording {episodes} expert episodes there")
+        record_demos(root, env_id=env_id, episodes=episodes, noise=noise, seed=seed + 10_000)
+        if run is not None:
+            run.note_recording(root, settings)
+    return root

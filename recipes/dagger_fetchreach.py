@@ -21,9 +21,14 @@ import torch
 from tqdm import tqdm
 
 from rlblocks.recipes._config import flag, parse_config, registered_env, valid_device
-from rlblocks.recipes.bc_fetchreach import ensure_dataset, make_actor, success_of
-from rlblocks.recipes.common import RunDir, load_checkpoint, recipe_name, save_checkpoint, seed_everything
-from rlblocks.recipes.record import KEY_MAP
+from rlblocks.recipes.common import (
+    RunDir,
+    ensure_dataset,
+    load_checkpoint,
+    recipe_name,
+    save_checkpoint,
+    seed_everything,
+)
 
 
 def _betas(text: str) -> str:
@@ -128,9 +133,18 @@ def main(argv=None, prog: str = "dagger-fetchreach", defaults: dict | None = Non
     from torchrl.record.loggers import CSVLogger
 
     from rlblocks.envs.goal_env import make_goal_env
-    from rlblocks.imitation import dagger, fetch_reach_expert, load_lerobot, pointmaze_expert, train_bc
+    from rlblocks.imitation import (
+        GOAL_ENV_KEY_MAP,
+        bc_actor,
+        dagger,
+        fetch_reach_expert,
+        load_lerobot,
+        pointmaze_expert,
+        success_of,
+        train_bc,
+    )
 
-    available = len(load_lerobot(root, key_map=KEY_MAP).meta.episodes)
+    available = len(load_lerobot(root, key_map=GOAL_ENV_KEY_MAP).meta.episodes)
     if need > available:
         raise SystemExit(f"--demos/--bc-demos ask for {need} episodes; {root} holds {available}")
     # Checkpoints after each BC fit and after DAgger (whose rounds run inside one library call); each phase seeds
@@ -154,8 +168,8 @@ def main(argv=None, prog: str = "dagger-fetchreach", defaults: dict | None = Non
     # BC: one fresh actor per demo count, trained on the first n demonstrations
     for n in tqdm(bc_counts[len(bc["demos"]):], desc=f"{prog} [bc]", unit="fit"):
         torch.manual_seed(cfg.seed)
-        buffer = load_lerobot(root, key_map=KEY_MAP, episodes=range(n), device=cfg.device)
-        actor = make_actor(obs_dim, act_dim, cfg.hidden, cfg.device)
+        buffer = load_lerobot(root, key_map=GOAL_ENV_KEY_MAP, episodes=range(n), device=cfg.device)
+        actor = bc_actor(obs_dim, act_dim, cfg.hidden, cfg.device)
         train_bc(actor, buffer, steps=cfg.bc_steps, lr=cfg.lr, batch_size=cfg.batch_size, progress=False)
         env.set_seed(cfg.seed + 1)  # every fit is scored on the same evaluation episodes
         score = success_of(env, actor, cfg.eval_episodes, cfg.max_steps)
@@ -170,14 +184,14 @@ def main(argv=None, prog: str = "dagger-fetchreach", defaults: dict | None = Non
     env.set_seed(cfg.seed + 1)
     if dg is None:  # (None: not finished before a resume)
         if cfg.demos:
-            first = len(load_lerobot(root, key_map=KEY_MAP, episodes=range(cfg.demos)))
+            first = len(load_lerobot(root, key_map=GOAL_ENV_KEY_MAP, episodes=range(cfg.demos)))
             capacity = first + cfg.rounds * cfg.frames_per_round
-            buffer = load_lerobot(root, key_map=KEY_MAP, episodes=range(cfg.demos), capacity=capacity,
+            buffer = load_lerobot(root, key_map=GOAL_ENV_KEY_MAP, episodes=range(cfg.demos), capacity=capacity,
                                   device=cfg.device)
         else:
             buffer = ReplayBuffer(storage=LazyTensorStorage(cfg.rounds * cfg.frames_per_round, device=cfg.device))
         expert = fetch_reach_expert() if "Fetch" in cfg.env else pointmaze_expert(env)
-        actor = make_actor(obs_dim, act_dim, cfg.hidden, cfg.device)
+        actor = bc_actor(obs_dim, act_dim, cfg.hidden, cfg.device)
         m = dagger(env, actor, expert.to(cfg.device), buffer, rounds=cfg.rounds, beta=betas,
                    frames_per_round=cfg.frames_per_round, train_steps=cfg.train_steps, lr=cfg.lr,
                    batch_size=cfg.batch_size, eval_episodes=max(cfg.eval_episodes, 1), eval_max_steps=cfg.max_steps)

@@ -39,7 +39,6 @@ from rlblocks.recipes.common import (
     save_checkpoint,
     seed_everything,
 )
-from rlblocks.recipes.record import KEY_MAP
 
 ENV_ID = "PointMaze_UMaze-v3"
 UMAZE = [[1, 1, 1, 1, 1], [1, 0, 0, 0, 1], [1, 1, 1, 0, 1], [1, 0, 0, 0, 1], [1, 1, 1, 1, 1]]
@@ -216,12 +215,12 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
     from torchrl.objectives import ValueEstimators
     from torchrl.record.loggers import CSVLogger
 
-    from rlblocks.imitation import evaluate_policy, load_lerobot, pointmaze_expert
+    from rlblocks.imitation import GOAL_ENV_KEY_MAP, evaluate_policy, load_lerobot, pointmaze_expert
     from rlblocks.imitation.maxent_irl_continuous import maxent_irl_continuous, ppo_update
     from rlblocks.imitation.maxent_irl_features import LinearReward, RBFFeatures, StateActionFeatures
     from rlblocks.losses import PPOLoss
 
-    demos = load_lerobot(root, key_map=KEY_MAP)
+    demos = load_lerobot(root, key_map=GOAL_ENV_KEY_MAP)
     n_demos = len(demos.meta.episodes)
     rbf = RBFFeatures.grid([-1.5, -1.5], [1.5, 1.5], [cfg.rbf_grid] * 2, dims=[0, 1], normalize=True)
     reward = LinearReward(StateActionFeatures(rbf))

@@ -1,5 +1,7 @@
 """record: roll a scripted expert out on a goal env and write the episodes as a LeRobot v3.0 dataset.
 
+The recording itself is :func:`rlblocks.imitation.demos.record_demos`; this recipe adds the flags and a report.
+
 The expert is :func:`rlblocks.imitation.fetch_reach_expert` (FetchReach) or :func:`rlblocks.imitation.pointmaze_expert`
 (PointMaze), optionally with Gaussian action noise (TorchRL's ``AdditiveGaussianModule``; the stored action is the
 executed one, as in a teleoperated recording). Observations are ``concat(observation, desired_goal)`` at
@@ -18,12 +20,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import torch
-
 from rlblocks.recipes._config import parse_config
 from rlblocks.recipes.common import plot_learning_curve, seed_everything
-
-KEY_MAP = {"observation.state": "observation"}  # LeRobot name -> TorchRL key, for load_lerobot
 
 
 @dataclass
@@ -42,73 +40,12 @@ class Config:
     out_dir: str = field(default="outputs/record", metadata={"help": "CSV log and PNG"})
 
 
-def make_expert(env, env_id: str):
-    """The scripted expert for ``env_id`` (a TensorDictModule on the flat goal-env observation)."""
-    from rlblocks.imitation import fetch_reach_expert, pointmaze_expert
-
-    if "Fetch" in env_id:
-        return fetch_reach_expert()
-    if "Maze" in env_id:
-        return pointmaze_expert(env)
-    raise SystemExit(f"--env must be a FetchReach or PointMaze id (a scripted expert exists for those); got {env_id!r}")
-
-
-def check_flags(episodes: int, noise: float, frames_per_batch: int) -> None:
-    """Refuse bad numeric flags with a one-line message (SystemExit)."""
-    for flag, ok, value, want in (("--episodes", episodes > 0, episodes, "> 0"), ("--noise", noise >= 0, noise, ">= 0"),
-                                  ("--frames-per-batch", frames_per_batch > 0, frames_per_batch, "> 0")):
-        if not ok:
-            raise SystemExit(f"{flag} must be {want}; got {value}")
-
-
-def record_demos(root, *, env_id: str = "FetchReach-v4", episodes: int = 20, noise: float = 0.1,
-                 task: str = "reach the goal", seed: int = 0, frames_per_batch: int = 50,
-                 overwrite: bool = False, resume: bool = False) -> Path:
-    """Write ``episodes`` expert episodes on ``env_id`` (action noise ``noise``) as a LeRobot dataset at ``root``.
-
-    ``resume`` continues an interrupted recording (or appends to a finished one) until ``root`` holds ``episodes``;
-    the env and the noise are then seeded with ``seed`` plus the episodes already there, so no episode repeats.
-    """
-    from tensordict.nn import TensorDictSequential
-    from torchrl.modules import AdditiveGaussianModule
-
-    from rlblocks.envs.goal_env import make_goal_env
-    from rlblocks.imitation import record
-    from rlblocks.imitation.lerobot.write import is_lerobot_dataset, written_episodes
-
-    check_flags(episodes, noise, frames_per_batch)
-    root = Path(root)
-    if overwrite and resume:
-        raise SystemExit("--overwrite true and --resume true exclude each other: replace the dataset or continue it")
-    if root.exists() and any(root.iterdir()):
-        if not (overwrite or resume):
-            raise SystemExit(f"{root} exists and is not empty; pass --resume true to continue it (up to --episodes in "
-                             "all), --overwrite true to replace it, or another --dataset")
-        if not is_lerobot_dataset(root):
-            raise SystemExit(f"{root} is not a LeRobot dataset nor an unfinished recording; --overwrite and --resume "
-                             "take only those: pass another --dataset")
-    done = written_episodes(root) if resume else 0
-    torch.manual_seed(seed + done)
-    env = make_goal_env(env_id, seed=seed + done)
-    policy = make_expert(env, env_id)
-    if noise > 0:
-        policy = TensorDictSequential(
-            policy, AdditiveGaussianModule(env.action_spec, sigma_init=float(noise), sigma_end=float(noise))
-        )
-    robot = "fetch" if "Fetch" in env_id else "point"
-    try:
-        out = record(env, policy, root, episodes, task=task, frames_per_batch=frames_per_batch,
-                     robot_type=robot, overwrite=overwrite, resume=resume)
-    except (FileExistsError, ValueError) as err:  # e.g. a dataset of another fps or features: say why, no traceback
-        raise SystemExit(f"{root}: {err}") from err
-    finally:
-        env.close()
-    return out
-
-
 def main(argv=None, prog: str = "record", defaults: dict | None = None) -> dict:
     cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
-    check_flags(cfg.episodes, cfg.noise, cfg.frames_per_batch)
+
+    from rlblocks.imitation.demos import GOAL_ENV_KEY_MAP, check_record_flags, record_demos
+
+    check_record_flags(cfg.episodes, cfg.noise, cfg.frames_per_batch)
     seed_everything(cfg.seed)
     out = Path(cfg.out_dir)
     root = Path(cfg.dataset) if cfg.dataset else out / "dataset"
@@ -121,7 +58,7 @@ def main(argv=None, prog: str = "record", defaults: dict | None = None) -> dict:
 
     from rlblocks.imitation import load_lerobot
 
-    td = load_lerobot(root, key_map=KEY_MAP)[:]  # read back what was written
+    td = load_lerobot(root, key_map=GOAL_ENV_KEY_MAP)[:]  # read back what was written
     episode = td["episode"].reshape(-1)
     ids = episode.unique().tolist()
     logger = CSVLogger(exp_name="record", log_dir=str(out))

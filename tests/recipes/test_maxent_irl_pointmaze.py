@@ -6,9 +6,9 @@ from pathlib import Path
 import pytest
 import torch
 
+from rlblocks.imitation import GOAL_ENV_KEY_MAP as KEY_MAP
 from rlblocks.imitation import load_lerobot
 from rlblocks.recipes import maxent_irl_pointmaze
-from rlblocks.recipes.record import KEY_MAP
 
 
 def test_maxent_irl_pointmaze_tiny(tmp_path):
