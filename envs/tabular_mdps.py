@@ -128,14 +128,7 @@ def river_swim(
             P[s, 1, s - 1], P[s, 1, s] = 0.4, 0.6
         else:
             P[s, 1, s - 1], P[s, 1, s], P[s, 1, s + 1] = 0.05, 0.6, 0.35
-    R = torch.zeros(n, 2, dtype=torch.float64)
-    R[0, 0], R[n - 1, 1] = small_reward, large_reward
-    initial = torch.zeros(n, dtype=torch.float64)
-    initial[0] = 1.0
-    return TabularMDP(
-        P.to(dtype=dtype, device=device), R.to(dtype=dtype, device=device), gamma,
-        initial.to(dtype=dtype, device=device), meta={"name": "river_swim"},
-    )
+    return _two_ended(P, small_reward, large_reward, gamma, dtype, device, {"name": "river_swim"})
 
 
 def chain(
@@ -168,14 +161,7 @@ def chain(
     for a, (intended, other) in enumerate(((left, right), (right, left))):
         P[s, a, intended] += 1.0 - slip
         P[s, a, other] += slip
-    R = torch.zeros(n, 2, dtype=torch.float64)
-    R[0, 0], R[n - 1, 1] = small_reward, large_reward
-    initial = torch.zeros(n, dtype=torch.float64)
-    initial[0] = 1.0
-    return TabularMDP(
-        P.to(dtype=dtype, device=device), R.to(dtype=dtype, device=device), gamma,
-        initial.to(dtype=dtype, device=device), meta={"name": "chain", "n": n},
-    )
+    return _two_ended(P, small_reward, large_reward, gamma, dtype, device, {"name": "chain", "n": n})
 
 
 def random_mdp(
@@ -210,3 +196,15 @@ def random_mdp(
         P = torch.zeros(*B, S, A, S, dtype=torch.float64).scatter_(-1, succ, weights)
     R = torch.rand(*B, S, A, generator=generator, dtype=torch.float64)
     return TabularMDP(P.to(dtype=dtype, device=device), R.to(dtype=dtype, device=device), gamma)
+
+
+def _two_ended(P, small_reward, large_reward, gamma, dtype, device, meta) -> TabularMDP:
+    """River swim's and the chain's shared end: ``small_reward`` for "left" in state 0, ``large_reward`` for "right"
+    in state ``n - 1``, every episode starting in state 0."""
+    n = P.shape[0]
+    R = torch.zeros(n, 2, dtype=torch.float64)
+    R[0, 0], R[n - 1, 1] = small_reward, large_reward
+    initial = torch.zeros(n, dtype=torch.float64)
+    initial[0] = 1.0
+    return TabularMDP(P.to(dtype=dtype, device=device), R.to(dtype=dtype, device=device), gamma,
+                      initial.to(dtype=dtype, device=device), meta=meta)
