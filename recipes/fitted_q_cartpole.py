@@ -14,6 +14,7 @@ checkpoints (``--resume``, the replay buffer included), a learning-curve PNG.
 
 from __future__ import annotations
 
+import secrets
 import shutil
 import time
 from dataclasses import dataclass
@@ -175,9 +176,7 @@ def main(argv=None, prog: str = "fitted-q-cartpole", defaults: dict | None = Non
     def checkpoint() -> None:
         # the buffer goes to a new folder first and the checkpoint names it: a kill at any point leaves a
         # checkpoint and the buffer it names; older dumps are removed once the checkpoint is in place
-        name = f"frames-{frames}"
-        if (buffers / name).exists():
-            shutil.rmtree(buffers / name)
+        name = f"frames-{frames}-{secrets.token_hex(4)}"  # a fresh folder: never the one a checkpoint names
         (buffers / name).mkdir(parents=True)
         rb.dumps(buffers / name)
         save_checkpoint(run.checkpoint, modules=modules, optimizers=optims, frames=frames,
