@@ -16,7 +16,7 @@ COMMANDS = ("list", "run")
 
 def _list() -> int:
     width = max(len(name) for name in RECIPES)
-    for name, (_, description, _) in sorted(RECIPES.items()):
+    for name, (_, description) in sorted(RECIPES.items()):
         print(f"{name:<{width}}  {description}")
     return 0
 
@@ -58,9 +58,9 @@ def _main(argv: list[str]) -> int:
     if args.name not in RECIPES:
         parser.error(f"unknown recipe {args.name!r}.{did_you_mean(args.name, list(RECIPES))} "
                      "`rlblocks list` shows them all.")
-    module_name, _, defaults = RECIPES[args.name]
+    module_name, _ = RECIPES[args.name]
     module = importlib.import_module(module_name)
-    result = module.main(rest, prog=f"rlblocks run {args.name}", defaults=defaults)
+    result = module.main(rest, prog=f"rlblocks run {args.name}")
     return 0 if result is None or not isinstance(result, int) else result
 
 

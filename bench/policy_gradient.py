@@ -82,8 +82,9 @@ EVAL_EPISODES = 10
 
 
 def run_ours(task: dict, algo: str, seed: int, frames: int, envs: int, eval_episodes: int, extra=()) -> dict:
-    from rlblocks.recipes.policy_gradient import main
+    from rlblocks.recipes import ppo, trpo
 
+    main = (trpo if algo in trpo.LOSSES else ppo).main
     tag = "".join(f"-{str(x).strip('-')}" for x in extra)
     args = ["--env", task["env"], "--loss", algo, "--total-frames", frames, "--frames-per-batch", task["batch"],
             "--num-envs", envs, "--gamma", task["gamma"], "--lr", task["lr"]["trpo" if algo == "trpo" else "ppo"],

@@ -36,7 +36,7 @@ def collection_variants():
         TransformedEnv,
     )
 
-    from rlblocks.collectors.fast_rollout import VectorGymEnv
+    from rlblocks.collectors.vector_gym_env import VectorGymEnv
 
     def transformed(base, *transforms):
         env = TransformedEnv(base, Compose(*transforms))
@@ -71,13 +71,14 @@ def collection_variants():
 def time_collection(make, policy, batches: int = 3) -> float:
     from torchrl.collectors import Collector
 
-    import rlblocks.recipes.policy_gradient as pg
+    from rlblocks.modules import collection_policy, mlp_actor_critic
+    from rlblocks.recipes.training import make_env
 
-    single = pg.make_env("Pendulum-v1")
-    actor, _ = pg.make_actor_critic(single, 64, "normal" if policy == "sampler" else policy)
+    single = make_env("Pendulum-v1")
+    actor, _ = mlp_actor_critic(single, 64, "normal" if policy == "sampler" else policy)
     with torch.no_grad():
         actor(single.reset())
-    collector = Collector(make(), pg.collection_policy(actor) if policy == "sampler" else actor, frames_per_batch=1024,
+    collector = Collector(make(), collection_policy(actor) if policy == "sampler" else actor, frames_per_batch=1024,
                           total_frames=-1, device="cpu")
     it = iter(collector)
     next(it)
@@ -94,17 +95,21 @@ def update_variant(algo: str, policy: str, functional: bool, fast_optim: bool, l
     """A closure running one update on a fixed collected batch with the given switches."""
     from torchrl.collectors import Collector
 
-    import rlblocks.recipes.policy_gradient as pg
+    from rlblocks.losses import OnPolicyUpdate
+    from rlblocks.modules import mlp_actor_critic
+    from rlblocks.recipes import ppo, trpo
     from rlblocks.recipes._config import parse_config
+    from rlblocks.recipes.common import make_adam
+    from rlblocks.recipes.training import make_env
 
     flags = ["--loss", algo, "--policy", policy, "--critic-coeff", "0.5" if algo == "ppo" else "1.0",
              "--critic-loss", "l2", "--normalize-advantage", "true", "--adam-eps", "1e-5", "--gamma", "0.9"]
     if algo == "trpo":
         flags += ["--minibatch-size", "128", "--cg-iters", "15", "--max-grad-norm", "0"]
-    cfg = parse_config(pg.Config, flags, prog="ablation", description="")
+    cfg = parse_config((trpo if algo == "trpo" else ppo).Config, flags, prog="ablation", description="")
     torch.manual_seed(0)
-    single = pg.make_env(cfg.env)
-    actor, critic = pg.make_actor_critic(single, cfg.hidden, policy)
+    single = make_env(cfg.env)
+    actor, critic = mlp_actor_critic(single, cfg.hidden, policy)
     with torch.no_grad():
         actor(single.reset()), critic(single.reset())
     from torchrl.objectives import ValueEstimators
@@ -119,9 +124,9 @@ def update_variant(algo: str, policy: str, functional: bool, fast_optim: bool, l
     loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=cfg.gae_lambda)
     natural = algo == "trpo"
     params = list(critic.parameters() if natural else loss.parameters())
-    adam = pg.make_adam(params, lr=cfg.lr, eps=cfg.adam_eps) if fast_optim else None  # fused
+    adam = make_adam(params, lr=cfg.lr, eps=cfg.adam_eps) if fast_optim else None  # fused
     optim = adam or torch.optim.Adam(params, lr=cfg.lr, eps=1e-5)
-    collector = Collector(pg.make_env(cfg.env, num_envs=8), actor, frames_per_batch=1024, total_frames=-1)
+    collector = Collector(make_env(cfg.env, num_envs=8), actor, frames_per_batch=1024, total_frames=-1)
     batch = next(iter(collector))
     collector.shutdown()
 
@@ -143,7 +148,9 @@ def update_variant(algo: str, policy: str, functional: bool, fast_optim: bool, l
                 optim.step()
 
     if lean_minibatches:
-        return lambda: pg.update(cfg, loss, optim, batch.clone(), natural)
+        update = OnPolicyUpdate(loss, optim, epochs=cfg.epochs, minibatch_size=cfg.minibatch_size,
+                                max_grad_norm=cfg.max_grad_norm)
+        return lambda: update(batch.clone())
     return lambda: before(batch.clone())
 
 

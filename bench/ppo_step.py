@@ -1,7 +1,7 @@
 """CPU time of one PPO minibatch step (forward + backward), rlblocks' ``PPOLoss`` against TorchRL's ``ClipPPOLoss``
 (and, with ``--baseline``, against the ``PPOLoss`` of another checkout of rlblocks, imported in the same process).
 
-The recipe's settings (``recipes/policy_gradient.py``): 64-sample minibatches of Pendulum-sized data (3-dim
+The recipe's settings (``recipes/ppo.py``): 64-sample minibatches of Pendulum-sized data (3-dim
 observation, 1-dim action), 64x64 tanh MLP actor (state-independent-std Normal) and critic, clip 0.2, critic coeff
 0.5 with the l2 loss, entropy coeff 0, ``normalize_advantage=True``, ``functional=False``. All losses run the same
 module objects (no optimiser step moves them; separate copies alone differ by a few per cent: memory placement).

@@ -20,8 +20,9 @@ import torch
 from tensordict import TensorDict
 
 from rlblocks.losses import TRPOLoss
+from rlblocks.modules import mlp_actor_critic
 from rlblocks.recipes.common import make_adam
-from rlblocks.recipes.policy_gradient import make_actor_critic, make_env
+from rlblocks.recipes.training import make_env
 
 
 def _linears(module):
@@ -52,7 +53,7 @@ def main(argv=None) -> list[dict]:
                  line_search_max_iter=10, target_kl=0.01, gamma=0.99, gae_lambda=0.95, normalize_advantage=True,
                  learning_rate=1e-3, seed=args.seed, device="cpu", verbose=0)
     pol = model.policy
-    actor, critic = make_actor_critic(make_env("Hopper-v5"), 64)
+    actor, critic = mlp_actor_critic(make_env("Hopper-v5"), 64)
     scale = actor.module[0].module[1].state_independent_scale
     loss = TRPOLoss(actor, critic, delta=args.delta, damping=args.damping, cg_iters=15, backtrack_ratio=0.8,
                     max_backtracks=9, normalize_advantage=True, functional=False,

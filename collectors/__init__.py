@@ -5,8 +5,8 @@ from .bandits import run_bandit
 from .bonus_transforms import BonusRelabel, IntrinsicBonus
 from .build import BACKENDS, make_collector, reseed_collector
 from .dagger import ExpertRelabel, expert_action
-from .fast_rollout import VectorGymEnv, epoch_minibatches, loss_data_keys
 from .learned_reward import LearnedReward
+from .vector_gym_env import VectorGymEnv
 
 __all__ = [
     "BACKENDS",
@@ -15,9 +15,7 @@ __all__ = [
     "ExpertRelabel",
     "LearnedReward",
     "VectorGymEnv",
-    "epoch_minibatches",
     "expert_action",
-    "loss_data_keys",
     "make_collector",
     "reseed_collector",
     "run_bandit",

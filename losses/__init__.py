@@ -6,11 +6,13 @@
 TorchRL's ``ClipPPOLoss`` and ``ReinforceLoss`` (constructor, keys, outputs, composite actions, keyword calls), and
 all four read TorchRL's keys and value estimators, so they swap with TorchRL's losses in the same loop. TRPO and
 NPG share their base, ``TrustRegionLoss`` (:mod:`.trust_region`). ``FittedQLoss`` is fitted Q-iteration's loss.
+``OnPolicyUpdate`` (:mod:`.on_policy_update`) is what one collected batch does to any of them (or to TorchRL's).
 """
 
 from . import functional, natural_gradient
 from .fitted_q import FittedQLoss, double_q_learning_target, q_learning_target
 from .npg import NPGLoss
+from .on_policy_update import OnPolicyUpdate, epoch_minibatches, loss_data_keys
 from .ppo import PPOLoss
 from .reinforce import ReinforceLoss
 from .trpo import TRPOLoss
@@ -21,10 +23,13 @@ __all__ = [
     "double_q_learning_target",
     "q_learning_target",
     "NPGLoss",
+    "OnPolicyUpdate",
     "PPOLoss",
     "ReinforceLoss",
     "TRPOLoss",
     "TrustRegionLoss",
+    "epoch_minibatches",
     "functional",
+    "loss_data_keys",
     "natural_gradient",
 ]

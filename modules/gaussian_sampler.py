@@ -24,7 +24,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import IndependentNormal
 
-__all__ = ["GaussianSampler"]
+__all__ = ["GaussianSampler", "collection_policy"]
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 _MEAN_TYPES = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN)
@@ -85,3 +85,12 @@ class GaussianSampler(TensorDictModuleBase):
             log_prob = (-0.5 * eps.square() - scale.log()).sum(-1) - _HALF_LOG_2PI * loc.shape[-1]
             tensordict.set(self.log_prob_key, log_prob)
         return tensordict
+
+
+def collection_policy(actor):
+    """The collector's policy for ``actor``: a :class:`GaussianSampler` over its own parameters when it is a diagonal
+    Gaussian (the same law of samples at about half the per-step cost), else ``actor`` itself."""
+    try:
+        return GaussianSampler(actor)
+    except TypeError:
+        return actor

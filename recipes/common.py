@@ -7,7 +7,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import math
 import os
 import random
 import shutil
@@ -20,8 +19,7 @@ import torch
 __all__ = [
     "seed_everything", "save_checkpoint", "load_checkpoint", "plot_learning_curve", "RUN_MARKER", "RunDir",
     "run_config", "recipe_name", "default_out_dir", "demo_folder", "check_demos", "find_dataset", "ensure_dataset",
-    "orthogonal_init_",
-    "collection_policy", "make_adam", "MetricsCSV",
+    "make_adam", "MetricsCSV",
 ]
 
 #: The file that makes a folder an rlblocks run folder: the recipe, the settings that shape the run, what it writes.
@@ -125,27 +123,6 @@ def plot_learning_curve(
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
-
-
-@torch.no_grad()
-def orthogonal_init_(module: torch.nn.Module, head_gain: float) -> None:
-    """Orthogonal weights with gain sqrt(2) and zero biases for the hidden layers, ``head_gain`` for the output
-    layer (stable-baselines3's ``ortho_init``: 0.01 for the policy head, 1 for the value head)."""
-    layers = [m for m in module.modules() if isinstance(m, torch.nn.Linear)]
-    for i, layer in enumerate(layers):
-        torch.nn.init.orthogonal_(layer.weight, gain=head_gain if i == len(layers) - 1 else math.sqrt(2))
-        torch.nn.init.zeros_(layer.bias)
-
-
-def collection_policy(actor):
-    """The collector's policy: the lean :class:`~rlblocks.modules.GaussianSampler` over the actor's own parameters
-    for the diagonal Gaussian (same samples' law, half the per-step cost), else the actor itself."""
-    from rlblocks.modules import GaussianSampler
-
-    try:
-        return GaussianSampler(actor)
-    except TypeError:
-        return actor
 
 
 def make_adam(params, *, lr: float, eps: float = 1e-8) -> torch.optim.Optimizer:

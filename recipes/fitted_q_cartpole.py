@@ -43,6 +43,7 @@ from rlblocks.recipes.common import (
     save_checkpoint,
     seed_everything,
 )
+from rlblocks.recipes.training import evaluate
 
 LOSSES = ("fitted-q", "torchrl-dqn")
 
@@ -114,16 +115,6 @@ def make_loss(cfg: Config, actor):
     updater = SoftUpdate(loss, tau=cfg.tau) if cfg.tau > 0 else HardUpdate(
         loss, value_network_update_interval=cfg.target_update)
     return loss, updater
-
-
-def evaluate(env, actor, episodes: int, max_steps: int = 1000) -> float:
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    returns = []
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(episodes):
-            returns.append(env.rollout(max_steps, actor)["next", "reward"].sum().item())
-    return sum(returns) / max(len(returns), 1)
 
 
 def update(cfg: Config, loss, updater, optim, rb) -> dict:
@@ -221,7 +212,7 @@ def main(argv=None, prog: str = "fitted-q-cartpole", defaults: dict | None = Non
             collector.update_policy_weights_()
             if (frames // cfg.frames_per_batch) % cfg.checkpoint_every == 0 and frames < cfg.total_frames:
                 checkpoint()
-                reseed_collector(collector, cfg.seed + frames)  # as a resumed run starts (see policy_gradient)
+                reseed_collector(collector, cfg.seed + frames)  # as a resumed run starts (see recipes/training.py)
         bar.close()
         collector.shutdown()
         checkpoint()

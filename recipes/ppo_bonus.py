@@ -4,9 +4,9 @@ The chain (``rlblocks.envs.chain``): ``--chain`` states, start at the left end; 
 0.01, going right at the right end pays 1, episodes of ``--horizon`` steps. Plain PPO finds the 0.01 and stays there;
 with ``IntrinsicBonus(CountBonus(S))`` in the env (reward ``r + beta / sqrt(N(s'))``, counts of the states reached)
 the same PPO walks to the far end. One-hot observations, ``rlblocks.collectors.make_collector`` (``--backend process
---workers N``: the counts are shared across the processes), GAE, our ``PPOLoss``. Logs CSV per variant (TorchRL's
-per-scalar files and a ``metrics.csv``), prints the frame at which the far reward was first reached and the greedy
-policy's return, and saves a PNG of both curves.
+--workers N``: the counts are shared across the processes), GAE, our ``PPOLoss`` and ``OnPolicyUpdate``. Logs CSV
+per variant (TorchRL's per-scalar files and a ``metrics.csv``), prints the frame at which the far reward was first
+reached and the greedy policy's return, and saves a PNG of both curves.
 
     rlblocks run ppo-bonus --chain 20 --total-frames 20000 --seed 0
 """
@@ -20,7 +20,6 @@ from pathlib import Path
 import torch
 
 from rlblocks.collectors.build import make_collector
-from rlblocks.collectors.fast_rollout import epoch_minibatches, loss_data_keys
 from rlblocks.recipes._config import BACKEND_HELP, WORKERS_HELP, check_workers, flag, parse_config, valid_backend
 from rlblocks.recipes.common import (
     MetricsCSV,
@@ -104,7 +103,7 @@ def train(cfg: Config, variant: str) -> dict:
     from torchrl.objectives import ValueEstimators
     from torchrl.record.loggers import CSVLogger
 
-    from rlblocks.losses import PPOLoss
+    from rlblocks.losses import OnPolicyUpdate, PPOLoss
     from rlblocks.modules.bonuses import CountBonus
 
     seed_everything(cfg.seed)
@@ -114,7 +113,8 @@ def train(cfg: Config, variant: str) -> dict:
     actor, critic = make_agent(cfg)
     loss = PPOLoss(actor, critic, entropy_coeff=cfg.entropy_coeff, loss_critic_type="l2", functional=False)
     loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=cfg.gae_lambda)
-    optim = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
+    update = OnPolicyUpdate(loss, torch.optim.Adam(loss.parameters(), lr=cfg.lr), epochs=cfg.epochs,
+                            minibatch_size=cfg.minibatch_size, max_grad_norm=0.5)
     collector = make_collector(lambda: make_env(cfg, bonus), actor, frames_per_batch=cfg.frames_per_batch,
                                total_frames=cfg.total_frames, backend=cfg.backend, workers=cfg.workers, seed=cfg.seed)
     logger = CSVLogger(exp_name=variant, log_dir=cfg.out_dir)
@@ -133,15 +133,7 @@ def train(cfg: Config, variant: str) -> dict:
         logger.log_scalar("far_reward_fraction", far, step=frames)
         logger.log_scalar("episode_return", curve[2][-1], step=frames)
         table.log(frames, {"far_reward_fraction": far, "episode_return": curve[2][-1]})
-        with torch.no_grad():
-            loss.value_estimator(batch)
-        flat = batch.reshape(-1).select(*loss_data_keys(loss), strict=False)
-        for minibatch in epoch_minibatches(flat, cfg.minibatch_size, epochs=cfg.epochs):
-            out = loss(minibatch)
-            optim.zero_grad(set_to_none=True)
-            (out["loss_objective"] + out["loss_entropy"] + out["loss_critic"]).backward()
-            torch.nn.utils.clip_grad_norm_(loss.parameters(), 0.5)
-            optim.step()
+        update(batch)
         collector.update_policy_weights_()
     collector.shutdown()
     result = {"first_far_frame": first_far, "final_far_fraction": curve[1][-1], "curve": curve, "frames": frames,

@@ -10,8 +10,7 @@ import torch
 
 from rlblocks.collectors import VectorGymEnv
 from rlblocks.collectors.build import BACKENDS, RAY_INSTALL, check_backend, make_collector, reseed_collector
-from rlblocks.modules import GaussianSampler
-from rlblocks.recipes.policy_gradient import make_actor_critic
+from rlblocks.modules import GaussianSampler, mlp_actor_critic
 
 make_env = functools.partial(VectorGymEnv, "Pendulum-v1", 2)  # module level: the process workers unpickle it
 
@@ -20,7 +19,7 @@ make_env = functools.partial(VectorGymEnv, "Pendulum-v1", 2)  # module level: th
 def policy():
     torch.manual_seed(0)
     env = VectorGymEnv("Pendulum-v1", 1)
-    actor, _ = make_actor_critic(env, 8)
+    actor, _ = mlp_actor_critic(env, 8)
     actor(env.reset())
     return actor, GaussianSampler(actor)
 
@@ -99,7 +98,7 @@ def test_ray_not_installed_names_the_extra(monkeypatch):
 
 def test_recipe_flags_one_line_and_nothing_written(tmp_path, capsys, monkeypatch):
     from rlblocks.recipes._config import FlagError
-    from rlblocks.recipes.policy_gradient import main
+    from rlblocks.recipes.ppo import main
 
     out = tmp_path / "run"
     with pytest.raises(FlagError, match="argument --backend: backend must be one of direct, process, ray"):

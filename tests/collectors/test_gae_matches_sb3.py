@@ -13,7 +13,7 @@ from torchrl.objectives import ValueEstimators
 
 from rlblocks.collectors import VectorGymEnv
 from rlblocks.losses import TRPOLoss
-from rlblocks.recipes.policy_gradient import make_actor_critic
+from rlblocks.modules import mlp_actor_critic
 
 buffers = pytest.importorskip("stable_baselines3.common.buffers")
 
@@ -24,7 +24,7 @@ def test_torchrl_gae_on_vector_gym_env_equals_sb3_rollout_buffer():
     torch.manual_seed(0)
     env = VectorGymEnv("Hopper-v5", ENVS, max_episode_steps=21)  # random episodes here end both ways
     env.set_seed(0)
-    actor, critic = make_actor_critic(env, 16)
+    actor, critic = mlp_actor_critic(env, 16)
     with torch.no_grad():
         data = env.rollout(STEPS, actor, break_when_any_done=False)  # [ENVS, STEPS], auto-reset
         loss = TRPOLoss(actor, critic, functional=False)

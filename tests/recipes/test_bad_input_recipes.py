@@ -13,7 +13,8 @@ from rlblocks.recipes._config import FlagError, parse_config
 from rlblocks.recipes.common import RUN_MARKER, default_out_dir
 
 REACH = Path(__file__).resolve().parents[1] / "data" / "lerobot" / "reach"  # 20 FetchReach episodes
-PG = "rlblocks.recipes.policy_gradient"
+PG = "rlblocks.recipes.ppo"
+ON_POLICY = ("rlblocks.recipes.ppo", "rlblocks.recipes.trpo", "rlblocks.recipes.reinforce")
 TINY = ["--total-frames", "128", "--frames-per-batch", "64", "--epochs", "1", "--eval-episodes", "0",
         "--hidden", "16"]
 
@@ -27,9 +28,8 @@ def snapshot(folder: Path) -> dict:
 
 
 def run_pg(args, out, name="ppo-pendulum"):
-    from rlblocks.recipes.policy_gradient import main
-
-    return main([*TINY, *args, "--out-dir", str(out)], prog=f"rlblocks run {name}", defaults=RECIPES[name][2])
+    main = importlib.import_module(RECIPES[name][0]).main
+    return main([*TINY, *args, "--out-dir", str(out)], prog=f"rlblocks run {name}")
 
 
 BAD_FLAGS = [
@@ -64,7 +64,7 @@ def test_bad_numeric_flag_is_one_line_naming_the_flag(module, flag, value, expec
     assert not out.exists()
 
 
-@pytest.mark.parametrize("module", sorted({m for m, _, _ in RECIPES.values()} - {"rlblocks.recipes.record"}))
+@pytest.mark.parametrize("module", sorted({m for m, _ in RECIPES.values()} - {"rlblocks.recipes.record"}))
 def test_every_numeric_field_declares_its_range(module):
     cfg = importlib.import_module(module).Config
     for field in dataclasses.fields(cfg):
@@ -84,10 +84,12 @@ def test_unknown_env_and_missing_gpu_are_one_line(tmp_path, capsys):
 
 
 def test_each_recipe_has_its_own_default_folder():
-    names = [n for n, (m, _, _) in RECIPES.items() if m == PG]
-    module = importlib.import_module(PG)
-    dirs = {parse_config(module.Config, [], prog=f"rlblocks run {n}", description="",
-                         defaults=default_out_dir(f"rlblocks run {n}", RECIPES[n][2])).out_dir for n in names}
+    names = [n for n, (m, _) in RECIPES.items() if m in ON_POLICY]
+    dirs = set()
+    for n in names:
+        module = importlib.import_module(RECIPES[n][0])
+        dirs.add(parse_config(module.Config, [], prog=f"rlblocks run {n}", description="",
+                              defaults=default_out_dir(f"rlblocks run {n}", module.PRESETS[n])).out_dir)
     assert dirs == {f"outputs/{n}" for n in names}
 
 

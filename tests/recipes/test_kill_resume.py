@@ -11,13 +11,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from rlblocks.recipes import RECIPES
-from rlblocks.recipes.policy_gradient import main
+from rlblocks.recipes.ppo import main
 
 FRAMES = 64 * 60
 ARGS = ["--total-frames", str(FRAMES), "--frames-per-batch", "64", "--minibatch-size", "32", "--epochs", "1",
         "--hidden", "16", "--eval-episodes", "0", "--checkpoint-every", "10", "--seed", "3"]
-DEFAULTS = RECIPES["ppo-pendulum"][2]
 
 
 def _csv(out: Path) -> dict:
@@ -44,10 +42,10 @@ def _assert_same_state(a, b, path=""):
 @pytest.mark.slow
 def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
     reference, killed = tmp_path / "reference", tmp_path / "killed"
-    main([*ARGS, "--out-dir", str(reference)], prog="ppo-pendulum", defaults=DEFAULTS)
+    main([*ARGS, "--out-dir", str(reference)], prog="ppo-pendulum")
 
-    code = (f"from rlblocks.recipes.policy_gradient import main; main({[*ARGS, '--out-dir', str(killed)]!r}, "
-            f"prog='ppo-pendulum', defaults={DEFAULTS!r})")
+    code = (f"from rlblocks.recipes.ppo import main; main({[*ARGS, '--out-dir', str(killed)]!r}, "
+            f"prog='ppo-pendulum')")
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             cwd=tmp_path)
     ckpt, log = killed / "checkpoint.pt", killed / "ppo" / "scalars" / "loss_objective.csv"
@@ -66,7 +64,7 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
     frames_at_kill = torch.load(ckpt, weights_only=False)["frames"]
     assert 0 < frames_at_kill < FRAMES and rows() > frames_at_kill // 64  # rows past the checkpoint to drop
 
-    summary = main([*ARGS, "--out-dir", str(killed), "--resume", "true"], prog="ppo-pendulum", defaults=DEFAULTS)
+    summary = main([*ARGS, "--out-dir", str(killed), "--resume", "true"], prog="ppo-pendulum")
     assert summary["frames"] == FRAMES
     assert _csv(killed) == _csv(reference) and len(_csv(reference)) >= 3
     rows = _csv(reference)["ppo/scalars/loss_objective.csv"].splitlines()

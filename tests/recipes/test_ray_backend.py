@@ -14,9 +14,12 @@ pytest.importorskip("ray")
 
 from rlblocks.collectors import VectorGymEnv  # noqa: E402
 from rlblocks.collectors.build import make_collector  # noqa: E402
-from rlblocks.modules import GaussianSampler  # noqa: E402
-from rlblocks.recipes import RECIPES  # noqa: E402
-from rlblocks.recipes.policy_gradient import Config, main, make_actor_critic, make_loss, update  # noqa: E402
+from rlblocks.losses import OnPolicyUpdate  # noqa: E402
+from rlblocks.modules import (
+    GaussianSampler,  # noqa: E402
+    mlp_actor_critic,  # noqa: E402
+)
+from rlblocks.recipes.ppo import Config, main, make_loss  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -38,11 +41,12 @@ def test_ray_batches_and_weight_sync_after_each_update(ray_runtime):
     torch.manual_seed(0)
     cfg = Config(epochs=1, minibatch_size=64)
     env = VectorGymEnv("Pendulum-v1", 1)
-    actor, critic = make_actor_critic(env, 16)
+    actor, critic = mlp_actor_critic(env, 16)
     with torch.no_grad():
         actor(env.reset()), critic(env.reset())
     loss = make_loss(cfg, actor, critic)
     optim = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    update = OnPolicyUpdate(loss, optim, epochs=cfg.epochs, minibatch_size=cfg.minibatch_size)
     sampler = GaussianSampler(actor)
     collector = make_collector(functools.partial(VectorGymEnv, "Pendulum-v1", 4), sampler, frames_per_batch=256,
                                total_frames=-1, backend="ray", workers=2, seed=0)  # -1: endless, here too
@@ -52,7 +56,7 @@ def test_ray_batches_and_weight_sync_after_each_update(ray_runtime):
             assert batch.shape == torch.Size([2, 4, 32])
             assert not torch.equal(batch["observation"][0, :, 0], batch["observation"][1, :, 0])  # own seeds
             before = _params(sampler)
-            update(cfg, loss, optim, batch, natural=False)
+            update(batch)
             collector.update_policy_weights_()
             mine = _params(sampler)
             assert any(not torch.equal(before[k], mine[k]) for k in mine)  # the update moved the weights
@@ -69,11 +73,9 @@ def test_ray_batches_and_weight_sync_after_each_update(ray_runtime):
 def test_ppo_pendulum_on_ray_learns_as_in_process(tmp_path, ray_runtime, capsys):
     frames = 40_960
     common = ["--total-frames", str(frames), "--eval-episodes", "5", "--seed", "0"]
-    defaults = RECIPES["ppo-pendulum"][2]
-    local = main([*common, "--num-envs", "8", "--out-dir", str(tmp_path / "direct")], prog="ppo-pendulum",
-                 defaults=defaults)
+    local = main([*common, "--num-envs", "8", "--out-dir", str(tmp_path / "direct")], prog="ppo-pendulum")
     distributed = main([*common, "--backend", "ray", "--workers", "2", "--num-envs", "4",
-                        "--out-dir", str(tmp_path / "ray")], prog="ppo-pendulum", defaults=defaults)
+                        "--out-dir", str(tmp_path / "ray")], prog="ppo-pendulum")
     def rates(run) -> str:  # frames/s with and without building the collector (a Ray start: several seconds)
         return (f"{run['frames_per_second']:.0f} frames/s in {run['seconds']:.1f} s, "
                 f"{frames / (run['seconds'] - run['collector_seconds']):.0f} after a {run['collector_seconds']:.1f} s "

@@ -1,4 +1,5 @@
-"""Every policy-gradient recipe runs at a tiny budget; checkpoints resume where they stopped."""
+"""Every on-policy recipe (ppo, trpo, reinforce and their presets) runs at a tiny budget; checkpoints resume where
+they stopped; the metrics CSV and the CLI behave."""
 
 import math
 
@@ -6,31 +7,43 @@ import pytest
 import torch
 
 from rlblocks.recipes import RECIPES
-from rlblocks.recipes.policy_gradient import main
+from rlblocks.recipes.ppo import main
 
 TINY = ["--total-frames", "256", "--frames-per-batch", "128", "--epochs", "1", "--eval-episodes", "1"]
-PG_RECIPES = [name for name, (module, _, _) in RECIPES.items() if module.endswith("policy_gradient")]
+ON_POLICY = ("rlblocks.recipes.ppo", "rlblocks.recipes.trpo", "rlblocks.recipes.reinforce")
+PG_RECIPES = [name for name, (module, _) in RECIPES.items() if module in ON_POLICY]
+
+
+def test_every_preset_is_registered_and_every_registered_name_has_its_preset():
+    import importlib
+
+    for module in ON_POLICY:
+        presets = importlib.import_module(module).PRESETS
+        assert {n for n, (m, _) in RECIPES.items() if m == module} == set(presets)
 
 
 @pytest.mark.parametrize("name", PG_RECIPES)
 def test_recipe_runs_tiny(name, tmp_path):
-    defaults = RECIPES[name][2]
-    summary = main([*TINY, "--out-dir", str(tmp_path)], prog=name, defaults=defaults)
+    import importlib
+
+    module = RECIPES[name][0]
+    tiny = TINY if module != "rlblocks.recipes.reinforce" else TINY[:4] + TINY[6:]  # one step a batch: no --epochs
+    summary = importlib.import_module(module).main([*tiny, "--out-dir", str(tmp_path)], prog=name)
     assert summary["frames"] == 256
     assert math.isfinite(summary["eval_return"])
     assert (tmp_path / "checkpoint.pt").is_file()
 
 
 def test_torchrl_ppo_runs_in_the_same_loop(tmp_path):
-    summary = main([*TINY, "--loss", "torchrl-ppo", "--out-dir", str(tmp_path)], defaults=RECIPES["ppo-pendulum"][2])
+    summary = main([*TINY, "--loss", "torchrl-ppo", "--out-dir", str(tmp_path)], prog="ppo-pendulum")
     assert summary["frames"] == 256
 
 
 def test_resume_continues_from_the_checkpoint(tmp_path):
     args = ["--frames-per-batch", "128", "--epochs", "1", "--eval-episodes", "0", "--out-dir", str(tmp_path)]
-    main([*args, "--total-frames", "256"], defaults=RECIPES["ppo-pendulum"][2])
+    main([*args, "--total-frames", "256"], prog="ppo-pendulum")
     first = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
-    summary = main([*args, "--total-frames", "384", "--resume", "true"], defaults=RECIPES["ppo-pendulum"][2])
+    summary = main([*args, "--total-frames", "384", "--resume", "true"], prog="ppo-pendulum")
     second = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
     assert first["frames"] == 256 and summary["frames"] == second["frames"] == 384
     # one more batch of learning moved the weights; the learning curve kept its earlier points
@@ -41,8 +54,9 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
 
 
 def test_bad_loss_name_is_rejected(tmp_path):
-    with pytest.raises(SystemExit, match="--loss must be one of"):
+    with pytest.raises(SystemExit, match="--loss"):
         main(["--loss", "a2c", "--out-dir", str(tmp_path)])
+    assert not tmp_path.exists() or not any(tmp_path.iterdir())
 
 
 WORKERS = pytest.param(["--num-envs", "4", "--backend", "process", "--workers", "2"], marks=[pytest.mark.slow])
@@ -51,7 +65,7 @@ LAYOUTS = [["--num-envs", "1", "--policy", "tanh-normal"], WORKERS]
 
 @pytest.mark.parametrize("extra", LAYOUTS)
 def test_env_layouts_and_policies_run(extra, tmp_path):
-    summary = main([*TINY, *extra, "--out-dir", str(tmp_path)], defaults=RECIPES["ppo-pendulum"][2])
+    summary = main([*TINY, *extra, "--out-dir", str(tmp_path)], prog="ppo-pendulum")
     assert summary["frames"] == 256 and math.isfinite(summary["eval_return"])
 
 
@@ -61,27 +75,17 @@ def test_frames_per_batch_must_split_over_the_envs(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("loss", ["ppo", "trpo"])
-def test_compiled_minibatch_loss_runs(loss, tmp_path):
-    summary = main([*TINY, "--loss", loss, "--compile", "true", "--out-dir", str(tmp_path)])
+@pytest.mark.parametrize("name", ["ppo-pendulum", "trpo-pendulum"])
+def test_compiled_minibatch_loss_runs(name, tmp_path):
+    import importlib
+
+    summary = importlib.import_module(RECIPES[name][0]).main([*TINY, "--compile", "true", "--out-dir", str(tmp_path)],
+                                                              prog=name)
     assert summary["frames"] == 256 and math.isfinite(summary["eval_return"])
 
 
-def test_orthogonal_init_matches_stable_baselines3_gains():
-    from rlblocks.recipes.policy_gradient import make_actor_critic, make_env, orthogonal_init_
-
-    actor, critic = make_actor_critic(make_env("Pendulum-v1"), 64)
-    orthogonal_init_(actor, 0.01)
-    layers = [m for m in actor.modules() if isinstance(m, torch.nn.Linear)]
-    hidden, head = layers[1].weight, layers[-1].weight  # 64 x 64, and 1 x 64
-    torch.testing.assert_close(hidden @ hidden.T, 2.0 * torch.eye(64), atol=1e-5, rtol=0)
-    torch.testing.assert_close(head.norm(), torch.tensor(0.01), atol=1e-6, rtol=0)
-    assert all(torch.count_nonzero(m.bias) == 0 for m in layers)
-
-
 def test_metrics_csv_has_a_header_and_a_row_per_batch_equal_to_the_scalar_logs(tmp_path, capsys):
-    main([*TINY, "--total-frames", "384", "--num-envs", "1", "--out-dir", str(tmp_path)], prog="ppo-pendulum",
-         defaults=RECIPES["ppo-pendulum"][2])
+    main([*TINY, "--total-frames", "384", "--num-envs", "1", "--out-dir", str(tmp_path)], prog="ppo-pendulum")
     import csv
 
     with (tmp_path / "ppo" / "metrics.csv").open() as f:

@@ -1,36 +1,32 @@
-"""Lean on-policy data plumbing for CPU loops: an in-process vectorised Gymnasium env and one-gather minibatches.
+"""An in-process vectorised Gymnasium env for CPU on-policy loops: :class:`VectorGymEnv`.
 
 Where the time of a TorchRL on-policy loop goes on one CPU thread (profiled on Pendulum-v1, see
 ``bench/RESULTS.md``): a ``GymEnv`` step with the usual transforms costs about ten raw Gymnasium steps (TensorDict
 and spec bookkeeping per key and per transform), and the collector and the policy module add as much again. All
-of it is paid per *call*, not per environment, so stepping many copies in one call divides it by their number:
+of it is paid per *call*, not per environment, so stepping many copies in one call divides it by their number.
 
-* :class:`VectorGymEnv` is a TorchRL ``EnvBase`` over ``num_envs`` Gymnasium envs stepped in a loop in this process
-  (no worker processes to feed on a small machine; the loop writes into preallocated arrays, without the info
-  merging and copies of Gymnasium's ``SyncVectorEnv``), with no auto-reset, so that TorchRL's own partial resets
-  (``"_reset"``) apply and the true final observation of every episode is kept. It does in NumPy, inside its step,
-  what would otherwise be three transforms: the float32 cast (``DoubleToFloat``), the action clip to the bounds
-  (an inverse ``ClipTransform``: the stored action stays the policy's sample) and the running episode return
-  (``RewardSum``'s ``episode_reward``). It halves the env's share of a collector step.
-* :func:`epoch_minibatches` shuffles a flat batch once per epoch (one gather of the few keys the loss reads) and
-  yields contiguous slices, which are views: no per-minibatch fancy indexing of a many-key TensorDict.
+:class:`VectorGymEnv` is a TorchRL ``EnvBase`` over ``num_envs`` Gymnasium envs stepped in a loop in this process
+(no worker processes to feed on a small machine; the loop writes into preallocated arrays, without the info
+merging and copies of Gymnasium's ``SyncVectorEnv``), with no auto-reset, so that TorchRL's own partial resets
+(``"_reset"``) apply and the true final observation of every episode is kept. It does in NumPy, inside its step,
+what would otherwise be three transforms: the float32 cast (``DoubleToFloat``), the action clip to the bounds
+(an inverse ``ClipTransform``: the stored action stays the policy's sample) and the running episode return
+(``RewardSum``'s ``episode_reward``). It halves the env's share of a collector step.
 
-Both are plain TorchRL/TensorDict objects: the env goes into ``torchrl.collectors.Collector`` (or
-``MultiSyncCollector``) and the minibatches into any TorchRL loss.
+It is a plain TorchRL env: it goes into ``torchrl.collectors.Collector`` (or ``MultiSyncCollector``, through
+:func:`rlblocks.collectors.make_collector`). The minibatch side of the same loop is
+:mod:`rlblocks.losses.on_policy_update`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
-
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-__all__ = ["VectorGymEnv", "epoch_minibatches", "loss_data_keys"]
+__all__ = ["VectorGymEnv"]
 
 
 class VectorGymEnv(EnvBase):
@@ -131,49 +127,3 @@ class VectorGymEnv(EnvBase):
         for env in self._envs:
             env.close()
         super().close(raise_if_closed=raise_if_closed)
-
-
-def loss_data_keys(loss, extra: Sequence[NestedKey] = ()) -> list[NestedKey]:
-    """The root keys a policy-gradient loss reads from a batch whose advantage is already computed: its
-    ``in_keys`` without the ``("next", ...)`` entries (only the value estimator reads those), plus the
-    ``advantage``, ``value_target`` and ``value`` keys of ``loss.tensor_keys`` (ours and TorchRL's) and ``extra``.
-    """
-    keys = [k for k in loss.in_keys if not (isinstance(k, tuple) and k[0] == "next")]
-    tensor_keys = getattr(loss, "tensor_keys", None)
-    for name in ("advantage", "value_target", "value"):
-        key = getattr(tensor_keys, name, None)
-        if key is not None:
-            keys.append(key)
-    return list(dict.fromkeys([*keys, *extra]))
-
-
-def epoch_minibatches(
-    data: TensorDictBase,
-    minibatch_size: int,
-    *,
-    epochs: int = 1,
-    keys: Sequence[NestedKey] | None = None,
-    generator: torch.Generator | None = None,
-) -> Iterator[TensorDictBase]:
-    """Yield ``epochs`` passes of shuffled minibatches of the flat batch ``data`` (batch shape ``[N]``).
-
-    Per epoch: one random permutation, one gather of ``data`` (restricted to ``keys`` that it holds, when
-    given), then ``N // minibatch_size`` contiguous slices of it (views). Every sample appears at most once per
-    epoch; the last ``N % minibatch_size`` samples of the permutation are dropped, as in a for-loop over
-    ``range(0, N - minibatch_size + 1, minibatch_size)``. Drawing the permutation with ``torch.randperm``
-    (from ``generator`` when given) gives the same minibatches as that loop over ``data[perm[i:i + mb]]``.
-    """
-    if data.batch_dims != 1:
-        raise ValueError(f"data must be flat (batch shape [N]); got {tuple(data.batch_size)}: use data.reshape(-1)")
-    n = data.shape[0]
-    if int(minibatch_size) != minibatch_size or not 1 <= minibatch_size <= n:
-        raise ValueError(f"minibatch_size must be an integer in [1, {n}] (the batch size); got {minibatch_size}")
-    if keys is not None:
-        present = set(data.keys(include_nested=True))
-        data = data.select(*[k for k in keys if k in present])
-    mb = int(minibatch_size)
-    for _ in range(int(epochs)):
-        perm = torch.randperm(n, device=data.device, generator=generator)
-        shuffled = data[perm]
-        for start in range(0, n - mb + 1, mb):
-            yield shuffled[start : start + mb]

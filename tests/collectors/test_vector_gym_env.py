@@ -1,19 +1,13 @@
-"""The in-process vector env steps like independent Gymnasium envs (partial resets, true final observations) and
-the one-gather minibatches are the per-minibatch-indexing loop's minibatches."""
+"""The in-process vector env steps like independent Gymnasium envs (partial resets, true final observations)."""
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torch import nn
 from torchrl.envs.utils import check_env_specs
-from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
-from torchrl.objectives import ClipPPOLoss
 
-from rlblocks.collectors.fast_rollout import VectorGymEnv, epoch_minibatches, loss_data_keys
-from rlblocks.losses import PPOLoss, TRPOLoss
+from rlblocks.collectors.vector_gym_env import VectorGymEnv
 
 
 def test_vector_env_steps_each_copy_like_its_own_gymnasium_env():
@@ -85,57 +79,11 @@ def test_collector_batches_keep_the_final_observation_and_restart_per_copy():
     assert following[ended].abs().max() <= 0.05
 
 
-def test_epoch_minibatches_equal_the_per_minibatch_indexing_loop():
-    n, mb, epochs = 50, 8, 3
-    data = TensorDict({"a": torch.arange(n).float().unsqueeze(-1), "b": torch.randn(n, 2), "c": torch.zeros(n)}, [n])
-    got = list(epoch_minibatches(data, mb, epochs=epochs, keys=["a", "b", "missing"],
-                                 generator=torch.Generator().manual_seed(3)))
-    g = torch.Generator().manual_seed(3)
-    expected = []
-    for _ in range(epochs):
-        perm = torch.randperm(n, generator=g)
-        expected += [data[perm[i : i + mb]] for i in range(0, n - mb + 1, mb)]
-    assert len(got) == len(expected) == epochs * (n // mb)
-    for x, y in zip(got, expected, strict=True):
-        assert set(x.keys()) == {"a", "b"}
-        torch.testing.assert_close(x["a"], y["a"])
-        torch.testing.assert_close(x["b"], y["b"])
-    for e in range(epochs):  # without replacement within an epoch
-        seen = torch.cat([x["a"] for x in got[e * (n // mb) : (e + 1) * (n // mb)]]).flatten()
-        assert seen.unique().numel() == seen.numel()
-
-
-def test_epoch_minibatches_reject_bad_inputs():
-    data = TensorDict({"a": torch.zeros(4, 5)}, [4, 5])
-    with pytest.raises(ValueError, match="flat"):
-        next(epoch_minibatches(data, 2))
-    with pytest.raises(ValueError, match="minibatch_size"):
-        next(epoch_minibatches(data.reshape(-1), 21))
+def test_vector_env_rejects_bad_inputs():
     with pytest.raises(ValueError, match="num_envs"):
         VectorGymEnv("CartPole-v1", 0)
     with pytest.raises(TypeError, match="use GymEnv"):
         VectorGymEnv("Blackjack-v1", 2)
-
-
-def _actor_critic():
-    net = nn.Sequential(nn.Linear(3, 8), nn.Tanh(), nn.Linear(8, 2))
-    from tensordict.nn import NormalParamExtractor
-
-    module = TensorDictModule(nn.Sequential(net, NormalParamExtractor()), in_keys=["observation"],
-                              out_keys=["loc", "scale"])
-    actor = ProbabilisticActor(module, in_keys=["loc", "scale"], distribution_class=IndependentNormal,
-                               return_log_prob=True)
-    return actor, ValueOperator(nn.Linear(3, 1), in_keys=["observation"])
-
-
-@pytest.mark.parametrize("cls", [PPOLoss, ClipPPOLoss, TRPOLoss])
-def test_loss_data_keys_are_the_root_keys_the_loss_reads(cls):
-    loss = cls(*_actor_critic())
-    keys = loss_data_keys(loss)
-    assert {"observation", "action", "action_log_prob", "advantage", "value_target", "state_value"} <= set(keys)
-    assert not any(isinstance(k, tuple) and k[0] == "next" for k in keys)
-    loss.set_keys(advantage="adv")
-    assert "adv" in loss_data_keys(loss) and "advantage" not in loss_data_keys(loss)
 
 
 def test_set_seed_seeds_copy_i_with_seed_plus_i():
