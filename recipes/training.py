@@ -144,8 +144,9 @@ def evaluate(env, policy, episodes: int, max_steps: int = 1000) -> float:
     without ``RewardSum`` has its rewards summed per trajectory)."""
     from torchrl.collectors import Evaluator
 
+    # TorchRL 0.16's trajectory layout, and no InitTracker appended to the caller's env (0.15 warns of both otherwise)
     evaluator = Evaluator(env, policy, num_trajectories=episodes, max_steps=max_steps,
-                          collector_kwargs={"traj_format": "cat"})  # TorchRL 0.16's layout (0.15 warns otherwise)
+                          collector_kwargs={"traj_format": "cat", "auto_register_policy_transforms": False})
     try:
         return float(evaluator.evaluate()["eval/reward"])
     finally:
