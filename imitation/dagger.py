@@ -178,13 +178,15 @@ def dagger(env: EnvBase, policy: TensorDictModuleBase, expert, buffer: ReplayBuf
            loss_module=None, initial_train: bool = True, eval_episodes: int = 0, eval_max_steps: int = 1000,
            eval_env: EnvBase | None = None,
            exploration_type: ExplorationType = ExplorationType.DETERMINISTIC, action_key: NestedKey = "action",
-           collector_kwargs: dict | None = None, progress: bool = True) -> TensorDict:
+           collector_kwargs: dict | None = None, progress: bool = True, backend: str = "direct", workers: int = 1,
+           make_env: Callable[[], EnvBase] | None = None, seed: int | None = None) -> TensorDict:
     """Run DAgger (module docstring) and return per-round metrics.
 
-    Each round builds a :class:`torchrl.collectors.Collector` over ``env`` running :class:`MixturePolicy` with
-    ``beta_i`` for ``frames_per_round`` frames, relabels them with :class:`~rlblocks.collectors.dagger.ExpertRelabel`
-    (its postproc), :func:`aggregate` s them into ``buffer`` and retrains ``policy`` with :func:`train_bc`
-    (warm-started: the same parameters and optimizer throughout).
+    Each round builds a collector running :class:`MixturePolicy` with ``beta_i`` for ``frames_per_round`` frames (a
+    :class:`torchrl.collectors.Collector` over ``env``, or with ``backend="process"`` / ``"ray"``
+    :func:`rlblocks.collectors.make_collector`'s ``workers`` over ``make_env``), relabels them in this process with
+    :class:`~rlblocks.collectors.dagger.ExpertRelabel`, :func:`aggregate` s them into ``buffer`` and retrains
+    ``policy`` with :func:`train_bc` (warm-started: the same parameters and optimizer throughout).
 
     Args:
         env: a TorchRL env whose observations the policy and the expert read (e.g.
@@ -203,6 +205,9 @@ def dagger(env: EnvBase, policy: TensorDictModuleBase, expert, buffer: ReplayBuf
         eval_env: the env evaluated on (default ``env``; e.g. a batched copy, so evaluation runs in one rollout).
         exploration_type: how the learner acts in the collector (default deterministic, as in the paper).
         collector_kwargs: extra ``Collector`` arguments.
+        backend, workers: where the rounds are collected (:func:`rlblocks.collectors.make_collector`; default
+            ``"direct"``: this process, over ``env``). make_env: builds one env per worker (needed unless
+            ``backend="direct"``). seed: with ``make_env``, round ``i``'s workers are seeded from ``seed + i``.
 
     Returns:
         a TensorDict ``[R]`` (``R = rounds``, plus the round-0 BC row with initial data and ``initial_train``) of
@@ -213,8 +218,14 @@ def dagger(env: EnvBase, policy: TensorDictModuleBase, expert, buffer: ReplayBuf
     """
     from torchrl.collectors import Collector  # imported here: importing collectors is slow and warns
 
+    from rlblocks.collectors.build import check_backend, make_collector
+
     if rounds < 0 or frames_per_round <= 0:
         raise ValueError(f"rounds must be >= 0 and frames_per_round > 0; got {rounds}, {frames_per_round}")
+    check_backend(backend, workers)
+    if backend != "direct" and make_env is None:
+        raise ValueError(f"backend {backend!r} builds its envs in the workers: pass make_env (a function returning "
+                         "one env), or backend='direct'")
     if train_steps is None and train_epochs is None:
         train_steps = 500
     schedule = beta_schedule(beta)
@@ -246,12 +257,21 @@ def dagger(env: EnvBase, policy: TensorDictModuleBase, expert, buffer: ReplayBuf
         finish(dict(round=0, beta=math.nan, labels=initial, new_labels=initial, expert_fraction=1.0), "bc round 0")
     for i in range(rounds):
         mixture.beta = float(schedule(i))
-        collector = Collector(env, mixture, frames_per_batch=frames_per_round, total_frames=frames_per_round,
-                              postproc=relabel, exploration_type=exploration_type, **(collector_kwargs or {}))
+        if backend == "direct":
+            collector = Collector(env, mixture, frames_per_batch=frames_per_round, total_frames=frames_per_round,
+                                  exploration_type=exploration_type, **(collector_kwargs or {}))
+        else:  # the workers get the mixture (learner weights and beta of this round) when the collector is built
+            collector = make_collector(make_env, mixture, frames_per_batch=frames_per_round,
+                                       total_frames=frames_per_round, backend=backend, workers=workers,
+                                       seed=None if seed is None else seed + i, exploration_type=exploration_type,
+                                       **(collector_kwargs or {}))
         try:
-            batch = next(iter(collector))
+            batch = relabel(next(iter(collector)))  # in this process: relabel counts the labels
         finally:
-            collector.shutdown(close_env=False)
+            if backend == "direct":
+                collector.shutdown(close_env=False)
+            else:
+                collector.shutdown()
         n = aggregate(buffer, batch, required=required)
         acted = batch.get(mixture.flag_key).float().mean()
         finish(dict(round=i + 1, beta=mixture.beta, labels=initial + relabel.labels, new_labels=n,

@@ -13,6 +13,7 @@ curves. Without ``--dataset`` a dataset is recorded with the scripted expert int
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +21,16 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from rlblocks.recipes._config import flag, parse_config, registered_env, valid_device
+from rlblocks.recipes._config import (
+    BACKEND_HELP,
+    WORKERS_HELP,
+    check_workers,
+    flag,
+    parse_config,
+    registered_env,
+    valid_backend,
+    valid_device,
+)
 from rlblocks.recipes.common import (
     RunDir,
     ensure_dataset,
@@ -72,6 +82,8 @@ class Config:
     target: float = flag(0.95, "success rate whose label cost is reported", range="[0, 1]")
     seed: int = flag(0, "random seed", range="[0, inf)")
     device: str = flag("cpu", "torch device", check=valid_device, shapes_run=False)
+    backend: str = flag("direct", BACKEND_HELP + "; collects DAgger's rounds", check=valid_backend, shapes_run=False)
+    workers: int = flag(1, WORKERS_HELP, range="[1, inf)")
     out_dir: str = flag("outputs/dagger-fetchreach", "CSV log, checkpoint, PNG, recorded demos")
     resume: bool = flag(False, "continue the run in --out-dir (finished BC fits and DAgger are kept; same settings)")
     overwrite: bool = flag(False, "replace the run in --out-dir (only the files this recipe writes)")
@@ -119,6 +131,7 @@ def to_target(labels, success, episodes: int, target: float):
 
 def main(argv=None, prog: str = "dagger-fetchreach", defaults: dict | None = None) -> dict:
     cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
+    check_workers(cfg.backend, cfg.workers)
     bc_counts, betas = _ints(cfg.bc_demos), [float(b) for b in cfg.beta.split(",")]
     out = Path(cfg.out_dir)
     logs = ["dagger-fetchreach"]
@@ -194,7 +207,9 @@ def main(argv=None, prog: str = "dagger-fetchreach", defaults: dict | None = Non
         actor = bc_actor(obs_dim, act_dim, cfg.hidden, cfg.device)
         m = dagger(env, actor, expert.to(cfg.device), buffer, rounds=cfg.rounds, beta=betas,
                    frames_per_round=cfg.frames_per_round, train_steps=cfg.train_steps, lr=cfg.lr,
-                   batch_size=cfg.batch_size, eval_episodes=max(cfg.eval_episodes, 1), eval_max_steps=cfg.max_steps)
+                   batch_size=cfg.batch_size, eval_episodes=max(cfg.eval_episodes, 1), eval_max_steps=cfg.max_steps,
+                   backend=cfg.backend, workers=cfg.workers, seed=cfg.seed + 1,
+                   make_env=functools.partial(make_goal_env, cfg.env, device=cfg.device))
         dg = {"round": m["round"].tolist(), "labels": m["labels"].tolist(), "success": m["success_rate"].tolist()}
         for labels, success in zip(dg["labels"], dg["success"], strict=True):
             logger.log_scalar("dagger/success_rate", success, step=labels)

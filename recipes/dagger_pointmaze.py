@@ -17,6 +17,7 @@ expert's (``labels_to_reach``).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import time
@@ -26,7 +27,16 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from rlblocks.recipes._config import flag, parse_config, registered_env, valid_device
+from rlblocks.recipes._config import (
+    BACKEND_HELP,
+    WORKERS_HELP,
+    check_workers,
+    flag,
+    parse_config,
+    registered_env,
+    valid_backend,
+    valid_device,
+)
 from rlblocks.recipes.common import MetricsCSV, RunDir, recipe_name, seed_everything
 
 
@@ -61,6 +71,8 @@ class Config:
     target: float = flag(0.95, "fraction of the expert's success whose label cost is reported", range="[0, 1]")
     seed: int = flag(0, "random seed", range="[0, inf)")
     device: str = flag("cpu", "torch device of the actor", check=valid_device, shapes_run=False)
+    backend: str = flag("direct", BACKEND_HELP + "; collects DAgger's rounds", check=valid_backend, shapes_run=False)
+    workers: int = flag(1, WORKERS_HELP, range="[1, inf)")
     out_dir: str = flag("outputs/dagger-pointmaze", "CSV log and PNG")
     overwrite: bool = flag(False, "replace the run in --out-dir (only the files this recipe writes)")
 
@@ -156,8 +168,14 @@ def as_buffer(frames: list, capacity: int, device: str):
     return buffer
 
 
+def pow_schedule(p: float, i: int) -> float:
+    """beta_i = p^(i+1): the expert's share of round i+1's steps."""
+    return p ** (i + 1)
+
+
 def main(argv=None, prog: str = "dagger-pointmaze", defaults: dict | None = None) -> dict:
     cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
+    check_workers(cfg.backend, cfg.workers)
     bc_counts = [int(x) for x in cfg.bc_demos.split(",") if x.strip()]
     out = Path(cfg.out_dir)
     run = RunDir(out, recipe=recipe_name(prog), cfg=cfg, outputs=["metrics.csv", "success_vs_labels.png"],
@@ -208,8 +226,9 @@ def main(argv=None, prog: str = "dagger-pointmaze", defaults: dict | None = None
     buffer = as_buffer(demos[: cfg.demos], sum(len(d) for d in demos[: cfg.demos]) +
                        cfg.rounds * cfg.frames_per_round, cfg.device)
     actor = make_actor(obs_dim, act_dim, cfg.hidden, cfg.device)
-    m = dagger(env, actor, expert, buffer, rounds=cfg.rounds, beta=lambda i: cfg.beta ** (i + 1),
-               frames_per_round=cfg.frames_per_round,
+    m = dagger(env, actor, expert, buffer, rounds=cfg.rounds, beta=functools.partial(pow_schedule, cfg.beta),
+               frames_per_round=cfg.frames_per_round, backend=cfg.backend, workers=cfg.workers, seed=cfg.seed + 1,
+               make_env=functools.partial(make_goal_env, cfg.env, device=cfg.device, max_episode_steps=cfg.max_steps),
                train_steps=cfg.train_steps, lr=cfg.lr, batch_size=cfg.batch_size, eval_episodes=cfg.eval_episodes,
                eval_max_steps=cfg.max_steps, eval_env=batched, progress=False)
     dg = {"labels": m["labels"].tolist(), "success": m["success_rate"].tolist()}

@@ -140,3 +140,38 @@ def test_dagger_on_fetch_reach_from_few_lerobot_demos():
                lr=3e-3, batch_size=64, eval_episodes=10, eval_max_steps=50, progress=False)
     assert m["labels"].tolist() == [100, 200, 300, 400]  # 2 demos of 50 frames, then 100 labels per round
     assert m["success_rate"][-1] >= 0.8 and m["success_rate"][-1] > m["success_rate"][0], m["success_rate"]
+
+
+def test_dagger_on_other_backends_needs_an_env_factory():
+    _, policy = linear_policy()
+    rb = ReplayBuffer(storage=LazyTensorStorage(10))
+    with pytest.raises(ValueError, match="pass make_env"):
+        dagger(lq_env(torch.eye(2), 0), policy, EXPERT, rb, rounds=1, backend="process", workers=2)
+    with pytest.raises(ValueError, match="backend must be one of"):
+        dagger(lq_env(torch.eye(2), 0), policy, EXPERT, rb, rounds=1, backend="mpi")
+
+
+@pytest.mark.slow
+def test_dagger_rounds_collected_by_worker_processes_are_labelled_here_and_learn():
+    """The test above with each round collected by 2 worker processes: the labels are counted and written in this
+    process (the expert's action on every collected observation), and DAgger still recovers the expert."""
+    import functools
+
+    torch.manual_seed(0)
+    demos = lq_env(torch.diag(torch.tensor([1.0, 0.0])), seed=0).rollout(20, EXPERT, break_when_any_done=False)
+    rb = ReplayBuffer(storage=LazyTensorStorage(1000))
+    rb.extend(demos.reshape(-1).select("observation", "action"))
+    lin, policy = linear_policy()
+    gain = nn.Linear(2, 2, bias=False)  # the expert as a picklable module (it travels to the workers)
+    with torch.no_grad():
+        gain.weight.copy_(-0.9 * torch.eye(2))
+    expert = TensorDictModule(gain, in_keys=["observation"], out_keys=["action"])
+    make_env = functools.partial(LinearQuadraticEnv, 1.2 * torch.eye(2), torch.eye(2), torch.eye(2),
+                                 0.1 * torch.eye(2), init_cov=torch.eye(2), batch_size=[8])
+    m = dagger(lq_env(torch.eye(2), seed=1), policy, expert, rb, rounds=2, beta=[0.0], frames_per_round=160,
+               train_steps=150, lr=0.05, batch_size=64, progress=False, backend="process", workers=2,
+               make_env=make_env, seed=5)
+    assert m["labels"].tolist() == [160, 320, 480] and m["new_labels"].tolist() == [160, 160, 160]
+    new = rb.storage[160:480]
+    torch.testing.assert_close(new["action"], -0.9 * new["observation"])
+    torch.testing.assert_close(lin.weight.detach(), -0.9 * torch.eye(2), atol=1e-2, rtol=0)

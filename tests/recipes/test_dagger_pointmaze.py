@@ -56,3 +56,19 @@ def test_recipe_runs_at_a_tiny_budget(tmp_path, capsys):
         dagger_pointmaze.main(["--out-dir", str(out)])
     with pytest.raises(SystemExit, match="increasing"):
         dagger_pointmaze.main(["--out-dir", str(tmp_path / "b"), "--bc-demos", "4,2"])
+
+
+@pytest.mark.slow
+def test_recipe_collects_dagger_rounds_in_worker_processes(tmp_path):
+    s = dagger_pointmaze.main(["--out-dir", str(tmp_path / "run"), "--bc-demos", "1", "--rounds", "2",
+                               "--frames-per-round", "20", "--ablation-every", "0", "--bc-steps", "10",
+                               "--train-steps", "10", "--batch-size", "16", "--hidden", "16", "--eval-episodes", "2",
+                               "--max-steps", "40", "--backend", "process", "--workers", "2"])
+    first = s["dagger"]["labels"][0]
+    assert s["dagger"]["labels"] == [first, first + 20, first + 40]  # each round's 20 frames from 2 workers
+
+
+def test_workers_without_a_backend_that_has_them_are_refused(tmp_path):
+    with pytest.raises(SystemExit, match="pass --backend process"):
+        dagger_pointmaze.main(["--out-dir", str(tmp_path / "run"), "--workers", "2"])
+    assert not (tmp_path / "run").exists()
