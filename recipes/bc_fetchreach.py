@@ -22,6 +22,7 @@ from tqdm import tqdm
 from rlblocks.recipes._config import flag, parse_config, registered_env, valid_device
 from rlblocks.recipes.common import (
     RunDir,
+    RunLog,
     ensure_dataset,
     load_checkpoint,
     plot_learning_curve,
@@ -66,8 +67,6 @@ def main(argv=None, prog: str = "bc-fetchreach", defaults: dict | None = None) -
                           seed=cfg.seed, run=run)
     seed_everything(cfg.seed)  # after a recording (which seeds on its own): the same run with or without one
 
-    from torchrl.record.loggers import CSVLogger
-
     from rlblocks.envs.goal_env import make_goal_env
     from rlblocks.imitation import GOAL_ENV_KEY_MAP, bc_actor, load_lerobot, success_of, train_bc
 
@@ -84,7 +83,7 @@ def main(argv=None, prog: str = "bc-fetchreach", defaults: dict | None = None) -
         meta = load_checkpoint(run.checkpoint, modules={"actor": actor}, optimizers={"optim": optim})
         done, curve = meta["frames"], tuple(meta["extra"]["curve"])
         run.truncate_csv(logs, meta["extra"]["csv_rows"])
-    logger = CSVLogger(exp_name="bc-fetchreach", log_dir=str(out))
+    log = RunLog(out, "bc-fetchreach", step="step")
 
     def checkpoint() -> None:  # "frames" counts gradient steps here
         save_checkpoint(run.checkpoint, modules={"actor": actor}, optimizers={"optim": optim}, frames=done,
@@ -99,7 +98,7 @@ def main(argv=None, prog: str = "bc-fetchreach", defaults: dict | None = None) -
             loss = m["loss"].mean().item()
             curve[0].append(done)
             curve[1].append(loss)
-            logger.log_scalar("loss_bc", loss, step=done)
+            log.log(done, {"loss_bc": loss})
             bar.set_postfix(loss=f"{loss:.4f}")
             bar.update(chunk)
             if len(curve[0]) % cfg.checkpoint_every == 0 and done < cfg.steps:
@@ -112,14 +111,13 @@ def main(argv=None, prog: str = "bc-fetchreach", defaults: dict | None = None) -
         env = make_goal_env(cfg.env, seed=cfg.seed + 1, device=cfg.device)
         summary.update(success_of(env, actor, cfg.eval_episodes, cfg.max_steps))
         env.close()
-        logger.log_scalar("success_rate", summary["success_rate"], step=done)
-        logger.log_scalar("eval_return", summary["eval_return"], step=done)
+        log.log(done, {"success_rate": summary["success_rate"], "eval_return": summary["eval_return"]})
     png = plot_learning_curve({"BC": curve}, out / "bc_loss.png", xlabel="gradient step", ylabel="BC loss (MSE)",
                               title=f"BC on {n_demos} demos ({len(buffer)} labels)")
     summary["png"] = str(png)
     print(f"{prog}: loss {summary['final_loss']:.4f} after {done} steps ({seconds:.1f} s)"
           + (f"; success {summary['success_rate']:.0%} over {cfg.eval_episodes} episodes" if cfg.eval_episodes
-             else "") + f"; saved {png}")
+             else "") + f"; metrics {log.path}, plot {png}, checkpoint {run.checkpoint}")
     return summary
 
 

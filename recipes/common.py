@@ -19,7 +19,7 @@ import torch
 __all__ = [
     "seed_everything", "save_checkpoint", "load_checkpoint", "plot_learning_curve", "RUN_MARKER", "RunDir",
     "run_config", "recipe_name", "default_out_dir", "demo_folder", "check_demos", "find_dataset", "ensure_dataset",
-    "make_adam", "MetricsCSV",
+    "make_adam", "MetricsCSV", "LOGGERS", "make_logger", "RunLog",
 ]
 
 #: The file that makes a folder an rlblocks run folder: the recipe, the settings that shape the run, what it writes.
@@ -203,6 +203,40 @@ class MetricsCSV:
         row = [int(step)] + [_cell(metrics.get(k)) for k in self.columns[1:]]
         with self.path.open("a", newline="") as f:
             csv.writer(f).writerow(row)
+
+
+#: ``--logger`` values: TorchRL's ``get_logger`` types (the non-CSV ones need their package installed).
+LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
+
+
+def make_logger(kind: str, out: str | Path, name: str):
+    """TorchRL's logger of ``kind`` writing the run ``name`` under ``out`` (``out/name/...`` for csv and
+    tensorboard); a missing package is a ``SystemExit`` naming it."""
+    from torchrl.record.loggers import get_logger
+
+    if kind not in LOGGERS:
+        raise SystemExit(f"--logger must be one of {LOGGERS}; got {kind!r}")
+    try:
+        return get_logger(kind, logger_name=str(out), experiment_name=name)
+    except ImportError as err:
+        raise SystemExit(f"--logger {kind} needs its package ({err}): pip install it, or pass --logger csv") from None
+
+
+class RunLog:
+    """A run's metrics, written twice: through TorchRL's logger of ``kind`` (csv: one file per scalar under
+    ``out/name/scalars``) and as one :class:`MetricsCSV` table, ``out/name/metrics.csv`` (a header, a row per
+    :meth:`log` call, first column ``step``)."""
+
+    def __init__(self, out: str | Path, name: str, *, kind: str = "csv", step: str = "frames") -> None:
+        self.logger = make_logger(kind, out, name)
+        self.table = MetricsCSV(Path(out) / name / "metrics.csv", step=step)
+        self.path = self.table.path
+
+    def log(self, step: int, metrics: Mapping[str, float]) -> None:
+        """Log every metric at ``step`` and append their row to ``metrics.csv``."""
+        for key, value in metrics.items():
+            self.logger.log_scalar(key, value, step=step)
+        self.table.log(step, metrics)
 
 
 def _cell(value) -> str:

@@ -22,7 +22,7 @@ from rlblocks.envs import gridworld
 from rlblocks.planning import policy_iteration
 from rlblocks.planning.cpi import compare_with_greedy, conservative_policy_iteration
 from rlblocks.recipes._config import flag, parse_config, valid_device
-from rlblocks.recipes.common import RunDir, plot_learning_curve, recipe_name, seed_everything
+from rlblocks.recipes.common import RunDir, RunLog, plot_learning_curve, recipe_name, seed_everything
 
 LAYOUTS = {
     "small": ["S....", ".#.#.", ".#X#.", ".....", "X...G"],
@@ -64,10 +64,8 @@ def main(argv=None, prog: str = "cpi-gridworld", defaults: dict | None = None) -
     j_star = float((nu * policy_iteration(mdp)["value"]).sum())
     print(f"{mdp}: {mdp.num_states} states, slip {cfg.slip}, gamma {cfg.gamma}; J*_nu = {j_star:.4f} ({cfg.restart})")
 
-    from torchrl.record.loggers import CSVLogger
-
     out = Path(cfg.out_dir)
-    logger = CSVLogger(exp_name="cpi-gridworld", log_dir=str(out))
+    log = RunLog(out, "cpi-gridworld", step="iteration")
     common = dict(restart=nu, max_iters=cfg.iterations, warn=False)
     runs = {
         "cpi_exact": lambda: {"cpi_exact": conservative_policy_iteration(mdp, tol=cfg.tol, **common)},
@@ -93,7 +91,7 @@ def main(argv=None, prog: str = "cpi-gridworld", defaults: dict | None = None) -
         torch.set_num_threads(threads)
 
     print(f"{'method':<22} {'steps':>6} {'J_nu':>9} {'J*-J_nu':>9} {'worst step':>11} {'min slack':>10} {'seconds':>8}")
-    summary, curves = {}, {}
+    summary, curves, rows = {}, {}, {}
     for name, td in results.items():
         objective = td["objective"]
         row = {
@@ -110,18 +108,19 @@ def main(argv=None, prog: str = "cpi-gridworld", defaults: dict | None = None) -
         print(f"{name:<22} {row['iterations']:>6d} {row['objective']:>9.4f} {row['gap']:>9.4f} "
               f"{row['worst_step']:>11.2e} {row['bound_slack']:>10.2e} {row['seconds']:>8.2f}")
         for k, value in enumerate(objective.tolist()):
-            logger.log_scalar(f"{name}/objective", value, step=k)
+            rows.setdefault(k, {})[f"{name}/objective"] = value
         for k, (alpha, est) in enumerate(zip(td["alpha"].tolist(), td["advantage_estimate"].tolist(), strict=True)):
-            logger.log_scalar(f"{name}/alpha", alpha, step=k)
-            logger.log_scalar(f"{name}/advantage_estimate", est, step=k)
+            rows.setdefault(k, {}).update({f"{name}/alpha": alpha, f"{name}/advantage_estimate": est})
         curves[name] = (range(len(row["objective_curve"])), row["objective_curve"])
+    for k in sorted(rows):  # a row per iteration, a column per method and quantity
+        log.log(k, rows[k])
     longest = max(len(c[1]) for c in curves.values())
     curves["J* (policy iteration)"] = ([0, longest - 1], [j_star, j_star])
     png = plot_learning_curve(
         curves, out / "cpi_objective.png", xlabel="iteration", ylabel=f"J under the {cfg.restart} restart",
         title=f"CPI vs greedy PI (slip {cfg.slip}, gamma {cfg.gamma})",
     )
-    print(f"saved {png}")
+    print(f"{prog}: metrics {log.path}, plot {png}")
     return {"J_star": j_star, "png": str(png), "methods": summary}
 
 

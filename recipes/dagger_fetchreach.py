@@ -33,6 +33,7 @@ from rlblocks.recipes._config import (
 )
 from rlblocks.recipes.common import (
     RunDir,
+    RunLog,
     ensure_dataset,
     load_checkpoint,
     recipe_name,
@@ -143,7 +144,6 @@ def main(argv=None, prog: str = "dagger-fetchreach", defaults: dict | None = Non
     seed_everything(cfg.seed)
 
     from torchrl.data import LazyTensorStorage, ReplayBuffer
-    from torchrl.record.loggers import CSVLogger
 
     from rlblocks.envs.goal_env import make_goal_env
     from rlblocks.imitation import (
@@ -168,7 +168,7 @@ def main(argv=None, prog: str = "dagger-fetchreach", defaults: dict | None = Non
         meta = load_checkpoint(run.checkpoint, modules={}, optimizers={})
         bc, dg = meta["extra"]["bc"], meta["extra"]["dagger"]
         run.truncate_csv(logs, meta["extra"]["csv_rows"])
-    logger = CSVLogger(exp_name="dagger-fetchreach", log_dir=str(out))
+    log = RunLog(out, "dagger-fetchreach", step="labels")
 
     def checkpoint() -> None:
         save_checkpoint(run.checkpoint, modules={}, optimizers={}, frames=len(bc["demos"]),
@@ -189,7 +189,7 @@ def main(argv=None, prog: str = "dagger-fetchreach", defaults: dict | None = Non
         bc["demos"].append(n)
         bc["labels"].append(len(buffer))
         bc["success"].append(score["success_rate"])
-        logger.log_scalar("bc/success_rate", score["success_rate"], step=len(buffer))
+        log.log(len(buffer), {"bc/success_rate": score["success_rate"]})
         checkpoint()
 
     # DAgger: from cfg.demos demonstrations, rounds of expert-labelled learner rollouts
@@ -212,7 +212,7 @@ def main(argv=None, prog: str = "dagger-fetchreach", defaults: dict | None = Non
                    make_env=functools.partial(make_goal_env, cfg.env, device=cfg.device))
         dg = {"round": m["round"].tolist(), "labels": m["labels"].tolist(), "success": m["success_rate"].tolist()}
         for labels, success in zip(dg["labels"], dg["success"], strict=True):
-            logger.log_scalar("dagger/success_rate", success, step=labels)
+            log.log(labels, {"dagger/success_rate": success})
         checkpoint()
     env.close()
     seconds = time.perf_counter() - start
@@ -230,7 +230,8 @@ def main(argv=None, prog: str = "dagger-fetchreach", defaults: dict | None = Non
     print("  DAgger " + ", ".join(f"{n}: {s:.2f}" for n, s in zip(dg["labels"], dg["success"], strict=True)))
     bc_to, dg_to = (summary[k] if summary[k] is not None else "not reached"
                     for k in ("bc_labels_to_target", "dagger_labels_to_target"))
-    print(f"  labels to {cfg.target:.0%}: BC {bc_to}, DAgger {dg_to}; saved {png}")
+    print(f"  labels to {cfg.target:.0%}: BC {bc_to}, DAgger {dg_to}")
+    print(f"{prog}: metrics {log.path}, plot {png}, checkpoint {run.checkpoint}")
     return summary
 
 

@@ -21,7 +21,7 @@ from rlblocks.envs import river_swim
 from rlblocks.planning.optimism import PSRL, UCRL2, EpsilonGreedyQLearning
 from rlblocks.planning.regret import run_episodic
 from rlblocks.recipes._config import flag, parse_config, valid_device
-from rlblocks.recipes.common import RunDir, recipe_name
+from rlblocks.recipes.common import RunDir, RunLog, recipe_name
 
 LABELS = {"psrl": "PSRL", "ucrl2": "UCRL2", "qlearning": "eps-greedy Q-learning"}
 
@@ -98,11 +98,9 @@ def main(argv=None, prog: str = "exploration-riverswim", defaults: dict | None =
     print(f"RiverSwim S={cfg.states}, H={cfg.horizon}, {cfg.episodes} episodes ({cfg.episodes * cfg.horizon} steps) "
           f"x {cfg.runs} runs, backend={cfg.backend}")
 
-    from torchrl.record.loggers import CSVLogger
-
     out = Path(cfg.out_dir)
-    logger = CSVLogger(exp_name="exploration-riverswim", log_dir=str(out))
-    curves, summary = {}, {}
+    log = RunLog(out, "exploration-riverswim", step="steps")
+    curves, summary, rows = {}, {}, {}
     for name in names:
         start = time.perf_counter()
         result = run_episodic(make_learner(name, cfg), mdp, cfg.episodes, seed=cfg.seed, backend=cfg.backend,
@@ -120,13 +118,15 @@ def main(argv=None, prog: str = "exploration-riverswim", defaults: dict | None =
             "seconds": seconds,
         }
         for k in range(cfg.log_every - 1, cfg.episodes, cfg.log_every):
-            logger.log_scalar(f"{name}/cumulative_regret", float(cum[:, k].mean()), step=(k + 1) * cfg.horizon)
+            rows.setdefault((k + 1) * cfg.horizon, {})[f"{name}/cumulative_regret"] = float(cum[:, k].mean())
         row = summary[name]
         print(f"{LABELS[name]:<22} regret {row['regret_mean']:9.1f} +- {row['regret_std']:7.1f} "
               f"[{row['regret_min']:.1f}, {row['regret_max']:.1f}]  ({seconds:.1f} s)")
+    for step in sorted(rows):  # a row per logged step, a column per learner
+        log.log(step, rows[step])
     png = plot_regret(curves, out / "riverswim_regret.png", horizon=cfg.horizon,
                       title=f"RiverSwim (S={cfg.states}, H={cfg.horizon}), {cfg.runs} runs")
-    print(f"saved {png}")
+    print(f"{prog}: metrics {log.path}, plot {png}")
     return summary
 
 

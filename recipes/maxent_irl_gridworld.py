@@ -22,7 +22,7 @@ import torch
 from tqdm import tqdm
 
 from rlblocks.recipes._config import flag, parse_config
-from rlblocks.recipes.common import RunDir, recipe_name, seed_everything
+from rlblocks.recipes.common import RunDir, RunLog, recipe_name, seed_everything
 
 CLIFF = [".......", ".......", ".......", "SXXXXXG"]
 
@@ -117,8 +117,6 @@ def main(argv=None, prog: str = "maxent-irl-gridworld", defaults: dict | None = 
     RunDir(cfg.out_dir, recipe=recipe_name(prog), cfg=cfg, checkpoint=None,
            outputs=["maxent-irl-gridworld", "maxent_irl_rewards.png"]).open()
     seed_everything(cfg.seed)
-    from torchrl.record.loggers import CSVLogger
-
     from rlblocks.envs import gridworld
     from rlblocks.imitation import empirical_visitation, maxent_irl
     from rlblocks.planning import occupancy, policy_evaluation
@@ -140,7 +138,7 @@ def main(argv=None, prog: str = "maxent-irl-gridworld", defaults: dict | None = 
     else:
         demos = rho_e
     features = torch.eye(S * A, dtype=f64).reshape(S, A, S * A)  # one-hot r(s, a): the reward is a free table
-    logger = CSVLogger(exp_name="maxent-irl-gridworld", log_dir=str(Path(cfg.out_dir)))
+    log = RunLog(cfg.out_dir, "maxent-irl-gridworld", step="iteration")
     start = time.perf_counter()
     with tqdm(total=cfg.iterations, desc=prog, unit="it") as bar:  # one call; the bar reports the steps it took
         fit = maxent_irl(mdp, features, demos, iterations=cfg.iterations, tol=cfg.tol)
@@ -148,8 +146,7 @@ def main(argv=None, prog: str = "maxent-irl-gridworld", defaults: dict | None = 
     seconds = time.perf_counter() - start
     m, done = fit["metrics"], fit["metrics"].shape[0]
     for i in range(done):
-        for key in ("loss", "feature_gap", "occupancy_gap"):
-            logger.log_scalar(key, m[key][i].item(), step=i + 1)
+        log.log(i + 1, {key: m[key][i].item() for key in ("loss", "feature_gap", "occupancy_gap")})
     policy = fit["policy"]
     rho = occupancy(mdp, policy, episodic=True)
     summary = {
@@ -159,7 +156,7 @@ def main(argv=None, prog: str = "maxent-irl-gridworld", defaults: dict | None = 
         "iterations": done, "seconds": seconds, "J_expert": j_e,
     }
     for key in ("return_ratio", "occupancy_gap"):
-        logger.log_scalar(key, summary[key], step=done)
+        log.logger.log_scalar(key, summary[key], step=done)  # the final figures; metrics.csv: a row per iteration
     panels = {"true reward r(s, a)": mdp.R, "recovered reward x tau_E (defined up to shaping)":
               fit["reward"] * cfg.tau_expert,
               "expert state occupancy": rho_e.sum(-1), "learner state occupancy": rho.sum(-1)}
@@ -170,7 +167,8 @@ def main(argv=None, prog: str = "maxent-irl-gridworld", defaults: dict | None = 
     summary["png"] = str(png)
     print(f"{prog}: {done} iterations in {seconds:.2f} s; return ratio J(learner)/J(expert) = "
           f"{summary['return_ratio']:.4f}, occupancy gap (L-inf) = {summary['occupancy_gap']:.2e} "
-          f"(demos' own gap {summary['demo_occupancy_gap']:.2e}); saved {png}")
+          f"(demos' own gap {summary['demo_occupancy_gap']:.2e})")
+    print(f"{prog}: metrics {log.path}, plot {png}")
     return summary
 
 

@@ -38,8 +38,9 @@ from rlblocks.recipes._config import (
     valid_device,
 )
 from rlblocks.recipes.common import (
-    MetricsCSV,
+    LOGGERS,
     RunDir,
+    RunLog,
     default_out_dir,
     load_checkpoint,
     plot_learning_curve,
@@ -48,12 +49,8 @@ from rlblocks.recipes.common import (
     seed_everything,
 )
 
-__all__ = ["LOGGERS", "OnPolicyConfig", "build_actor_critic", "check_on_policy", "evaluate", "make_env",
-           "make_logger", "parse_on_policy", "train_on_policy"]
-
-#: ``--logger`` values: TorchRL's ``get_logger`` types (the non-CSV ones need their package installed).
-LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
-
+__all__ = ["OnPolicyConfig", "build_actor_critic", "check_on_policy", "evaluate", "make_env", "parse_on_policy",
+           "train_on_policy"]
 
 @dataclass
 class OnPolicyConfig:
@@ -153,19 +150,6 @@ def evaluate(env, policy, episodes: int, max_steps: int = 1000) -> float:
         evaluator.shutdown()
 
 
-def make_logger(kind: str, out: Path, name: str):
-    """TorchRL's logger of ``kind`` writing the run ``name`` under ``out`` (``out/name/...`` for csv and
-    tensorboard)."""
-    from torchrl.record.loggers import get_logger
-
-    if kind not in LOGGERS:
-        raise SystemExit(f"--logger must be one of {LOGGERS}; got {kind!r}")
-    try:
-        return get_logger(kind, logger_name=str(out), experiment_name=name)
-    except ImportError as err:
-        raise SystemExit(f"--logger {kind} needs its package ({err}): pip install it, or pass --logger csv") from None
-
-
 def train_on_policy(cfg: OnPolicyConfig, *, prog: str, name: str, env, actor, loss, optimizer, update) -> dict:
     """Collect ``cfg.total_frames`` frames in batches, ``update(batch)`` after each, and write the run folder.
 
@@ -186,8 +170,7 @@ def train_on_policy(cfg: OnPolicyConfig, *, prog: str, name: str, env, actor, lo
         run.truncate_csv(logs, meta["extra"].get("csv_rows", {}))  # rows logged after the checkpoint go
     remaining = max(cfg.total_frames - frames, 0)
     remaining -= remaining % cfg.frames_per_batch
-    logger = make_logger(cfg.logger, out, name)
-    table = MetricsCSV(out / name / "metrics.csv")
+    log = RunLog(out, name, kind=cfg.logger)
 
     def checkpoint() -> None:
         save_checkpoint(run.checkpoint, modules=modules, optimizers=optims, frames=frames,
@@ -213,9 +196,7 @@ def train_on_policy(cfg: OnPolicyConfig, *, prog: str, name: str, env, actor, lo
                 curve[1].append(ret)
                 metrics["train_return"] = ret
                 bar.set_postfix(ret=f"{ret:.1f}")
-            for key, value in metrics.items():
-                logger.log_scalar(key, value, step=frames)
-            table.log(frames, metrics)
+            log.log(frames, metrics)
             bar.update(batch.numel())
             collector.update_policy_weights_()
             if (frames // cfg.frames_per_batch) % cfg.checkpoint_every == 0 and frames < cfg.total_frames:
@@ -233,13 +214,13 @@ def train_on_policy(cfg: OnPolicyConfig, *, prog: str, name: str, env, actor, lo
                    train_return=curve[1][-1] if curve[1] else float("nan"))
     if cfg.eval_episodes:
         summary["eval_return"] = evaluate(env, actor, cfg.eval_episodes)
-        logger.log_scalar("eval_return", summary["eval_return"], step=frames)
+        log.logger.log_scalar("eval_return", summary["eval_return"], step=frames)  # metrics.csv: a row per batch
     png = out / "learning_curve.png"
     if curve[0]:
         plot_learning_curve({name: curve}, png, title=f"{cfg.env}: {name}")
     train = f"final train return {summary['train_return']:.1f}" if curve[1] else "no episode ended in training"
     print(f"{prog}: {frames} frames in {seconds:.1f} s ({summary['frames_per_second']:.0f} frames/s), {train}"
           + (f", eval return {summary['eval_return']:.1f}" if "eval_return" in summary else ""))
-    print(f"{prog}: metrics {table.path}, learning curve {png if png.is_file() else '(none: no episode ended)'},"
+    print(f"{prog}: metrics {log.path}, learning curve {png if png.is_file() else '(none: no episode ended)'},"
           f" checkpoint {run.checkpoint}")
     return summary

@@ -26,6 +26,12 @@ def test_recipe_cpi_is_monotone_and_writes_png(tmp_path):
     assert png.stat().st_size > 10_000 and summary["png"] == str(png)
     scalars = tmp_path / "cpi-gridworld" / "scalars"
     assert (scalars / "cpi_exact" / "objective.csv").read_text().count("\n") == 9
+    table = (tmp_path / "cpi-gridworld" / "metrics.csv").read_text().splitlines()
+    header = table[0].split(",")
+    assert header[0] == "iteration" and len(table) == 1 + max(len(r["objective_curve"]) for r in methods.values())
+    column = header.index("cpi_exact/objective")
+    exact = methods["cpi_exact"]["objective_curve"]
+    assert [float(row.split(",")[column]) for row in table[1:]] == pytest.approx(exact)
 
 
 def test_recipe_rejects_bad_flags(tmp_path):

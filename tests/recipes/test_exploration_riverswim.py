@@ -18,6 +18,14 @@ def test_recipe_runs_and_writes_log_and_png(tmp_path):
     for name in summary:
         lines = (scalars / name / "cumulative_regret.csv").read_text().strip().splitlines()
         assert len(lines) == 3  # episodes 10, 20, 30
+    import csv
+
+    with (tmp_path / "exploration-riverswim" / "metrics.csv").open() as f:  # the same numbers, one table
+        rows = list(csv.DictReader(f))
+    assert [int(r["steps"]) for r in rows] == [200, 400, 600]  # H = 20
+    for name in summary:
+        values = [float(line.split(",")[1]) for line in (scalars / name / "cumulative_regret.csv").read_text().split()]
+        assert [float(r[f"{name}/cumulative_regret"]) for r in rows] == pytest.approx(values)
 
 
 def test_env_backend_matches_direct(tmp_path):
