@@ -22,8 +22,8 @@ import torch
 from rlblocks.collectors.build import make_collector
 from rlblocks.recipes._config import BACKEND_HELP, WORKERS_HELP, check_workers, flag, parse_config, valid_backend
 from rlblocks.recipes.common import (
-    MetricsCSV,
     RunDir,
+    RunLog,
     load_checkpoint,
     recipe_name,
     save_checkpoint,
@@ -101,7 +101,6 @@ def greedy_return(cfg: Config, actor) -> float:
 
 def train(cfg: Config, variant: str) -> dict:
     from torchrl.objectives import ValueEstimators
-    from torchrl.record.loggers import CSVLogger
 
     from rlblocks.losses import OnPolicyUpdate, PPOLoss
     from rlblocks.modules.bonuses import CountBonus
@@ -117,8 +116,7 @@ def train(cfg: Config, variant: str) -> dict:
                             minibatch_size=cfg.minibatch_size, max_grad_norm=0.5)
     collector = make_collector(lambda: make_env(cfg, bonus), actor, frames_per_batch=cfg.frames_per_batch,
                                total_frames=cfg.total_frames, backend=cfg.backend, workers=cfg.workers, seed=cfg.seed)
-    logger = CSVLogger(exp_name=variant, log_dir=cfg.out_dir)
-    table = MetricsCSV(Path(cfg.out_dir) / variant / "metrics.csv")
+    log = RunLog(cfg.out_dir, variant)
     frames, first_far, curve = 0, None, ([], [], [])
     for batch in collector:
         frames += batch.numel()
@@ -130,9 +128,7 @@ def train(cfg: Config, variant: str) -> dict:
         curve[0].append(frames)
         curve[1].append(far)
         curve[2].append(float(returns.mean()) if returns.numel() else 0.0)
-        logger.log_scalar("far_reward_fraction", far, step=frames)
-        logger.log_scalar("episode_return", curve[2][-1], step=frames)
-        table.log(frames, {"far_reward_fraction": far, "episode_return": curve[2][-1]})
+        log.log(frames, {"far_reward_fraction": far, "episode_return": curve[2][-1]})
         update(batch)
         collector.update_policy_weights_()
     collector.shutdown()
