@@ -87,15 +87,6 @@ def test_learn_false_freezes_the_agent_and_errors():
         run_bandit(env, agent, 10, record_every=20)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Bandit steps are many tiny ops: intra-op threads only add synchronisation (and stall on a busy CI box).
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _ucb1_ratios(means, horizons, batch=16):
     """UCB1's mean regret / ln T at each horizon, after checking Auer et al.'s Theorem 1 bound at each."""
     means = torch.tensor(means)

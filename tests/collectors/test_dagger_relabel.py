@@ -10,14 +10,6 @@ from rlblocks.collectors.dagger import ExpertRelabel, expert_action
 from rlblocks.envs.control import LinearQuadraticEnv
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def lq_env(batch=4, seed=0):
     A, B = torch.tensor([[1.0, 0.1], [0.0, 1.0]]), torch.tensor([[0.0], [0.1]])
     env = LinearQuadraticEnv(A, B, torch.eye(2), torch.eye(1), noise_cov=0.01 * torch.eye(2), batch_size=[batch],

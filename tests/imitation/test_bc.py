@@ -14,14 +14,6 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 from rlblocks.imitation.bc import BCLoss, bc_nll, train_bc
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def gaussian_actor(obs_dim, act_dim, dist=D.Normal, in_key="observation", **dist_kwargs):
     net = TensorDictModule(nn.Sequential(nn.Linear(obs_dim, 2 * act_dim), NormalParamExtractor()),
                            in_keys=[in_key], out_keys=["loc", "scale"])

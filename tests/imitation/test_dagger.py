@@ -17,14 +17,6 @@ from rlblocks.imitation.lerobot import load_lerobot
 REACH = Path(__file__).resolve().parents[1] / "data" / "lerobot" / "reach"
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def lq_env(init_cov, seed, batch=8, horizon=20):
     """x' = 1.2 x + u (unstable without control), cost x^T x + 0.1 u^T u, episodes of ``horizon`` steps."""
     env = LinearQuadraticEnv(1.2 * torch.eye(2), torch.eye(2), torch.eye(2), 0.1 * torch.eye(2), init_cov=init_cov,

@@ -20,14 +20,6 @@ REACH = Path(__file__).resolve().parents[1] / "data" / "lerobot" / "reach"
 U_MAZE = [[1, 1, 1, 1, 1], [1, 0, 0, 0, 1], [1, 1, 1, 0, 1], [1, 0, 0, 0, 1], [1, 1, 1, 1, 1]]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def success_rate(env, policy, episodes, max_steps):
     wins = []
     with torch.no_grad():

@@ -7,16 +7,6 @@ from torchrl.envs.utils import check_env_specs
 from rlblocks.envs.bandits import BanditEnv, ContextualBanditEnv
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Bandit steps are many tiny ops: intra-op threads only add synchronisation (and stall on a busy CI box).
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-
 @pytest.mark.parametrize("batch", [(), (3,), (2, 3)])
 @pytest.mark.parametrize("kwargs", [{}, {"distribution": "gaussian"}, {"common_random_numbers": True},
                                     {"distribution": "gaussian", "common_random_numbers": True}])

@@ -14,16 +14,6 @@ from rlblocks.modules.bandits.linucb import LinUCB, sherman_morrison
 from rlblocks.modules.bandits.thompson import ThompsonSampling, sample_beta, sample_gamma
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Bandit steps are many tiny ops: intra-op threads only add synchronisation (and stall on a busy CI box).
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-
 def _play(agent, actions, rewards):
     for a, r in zip(actions, rewards, strict=True):
         agent.observe(torch.as_tensor(a), torch.as_tensor(r, dtype=agent.counts.dtype))

@@ -22,14 +22,6 @@ AGENTS = {
 OK_ARMS = torch.tensor([0, 1, 2, 3, 0])
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _snapshot(agent) -> dict:
     return {k: (v.clone() if isinstance(v, torch.Tensor) else dict(v)) for k, v in agent.state_dict().items()}
 
