@@ -3,19 +3,17 @@ relabelling, bonuses, learned rewards and bandit loops into collection and repla
 
 from .bandits import run_bandit
 from .bonus_transforms import BonusRelabel, IntrinsicBonus
-from .build import BACKENDS, make_collector, reseed_collector
-from .dagger import ExpertRelabel, expert_action
+from .build import make_collector, reseed_collector
+from .dagger import ExpertRelabel
 from .learned_reward import LearnedReward
 from .vector_gym_env import VectorGymEnv
 
 __all__ = [
-    "BACKENDS",
     "BonusRelabel",
     "IntrinsicBonus",
     "ExpertRelabel",
     "LearnedReward",
     "VectorGymEnv",
-    "expert_action",
     "make_collector",
     "reseed_collector",
     "run_bandit",

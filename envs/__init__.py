@@ -3,13 +3,12 @@
 from .bandits import BanditEnv, ContextualBanditEnv
 from .control import (
     LinearQuadraticEnv,
-    angle_normalize,
     cartpole_cost,
     cartpole_dynamics,
     pendulum_cost,
     pendulum_dynamics,
 )
-from .goal_env import GOAL_KEYS, GoalFlatten, SuccessReader, make_goal_env
+from .goal_env import GoalFlatten, SuccessReader, make_goal_env
 from .gridworld_plot import plot_gridworld
 from .tabular_mdp_env import TabularMDPEnv
 from .tabular_mdps import GRID_ACTIONS, chain, gridworld, random_mdp, river_swim
@@ -17,13 +16,11 @@ from .tabular_mdps import GRID_ACTIONS, chain, gridworld, random_mdp, river_swim
 __all__ = [
     "BanditEnv",
     "ContextualBanditEnv",
-    "GOAL_KEYS",
     "GRID_ACTIONS",
     "GoalFlatten",
     "LinearQuadraticEnv",
     "SuccessReader",
     "TabularMDPEnv",
-    "angle_normalize",
     "cartpole_cost",
     "cartpole_dynamics",
     "chain",

@@ -37,21 +37,20 @@ from .extended_vi import (
 from .generative_model import (
     empirical_mdp,
     generative_model_curve,
-    loglog_slope,
     plan_with_generative_model,
     sample_transitions,
 )
 from .ilqr import ilqr
-from .learned_model import DynamicsModel, collect_transitions, fit_dynamics, transition_tensors
+from .learned_model import DynamicsModel, collect_transitions, fit_dynamics
 from .linalg import bicgstab
 from .linearize import linearize, quadratize, quadratize_final
 from .lqr import dare_residual, lqr
 from .optimism import PSRL, UCRL2, EpisodicLearner, EpsilonGreedyQLearning
-from .regret import DirectSampler, run_episodic
+from .regret import run_episodic
 from .soft import soft_bellman_optimality, soft_value_iteration
 from .tabular_mdp import TabularMDP
 
-_MODEL_ENV = ("ModelEnv", "cem_planner", "pendulum_observation", "pendulum_state")
+_MODEL_ENV = ("ModelEnv", "cem_planner")
 
 
 def __getattr__(name: str):
@@ -65,7 +64,6 @@ def __getattr__(name: str):
 
 __all__ = [
     *_MODEL_ENV,
-    "DirectSampler",
     "DynamicsModel",
     "EpisodicLearner",
     "EpsilonGreedyQLearning",
@@ -95,7 +93,6 @@ __all__ = [
     "ilqr",
     "l1_optimistic_transition",
     "linearize",
-    "loglog_slope",
     "lqr",
     "mixture",
     "occupancy",
@@ -111,7 +108,6 @@ __all__ = [
     "sample_transitions",
     "soft_bellman_optimality",
     "soft_value_iteration",
-    "transition_tensors",
     "ucrl2_confidence",
     "value_iteration",
 ]
