@@ -50,9 +50,20 @@ def _counts(text: str) -> str:
     return text
 
 
+def _goal_cell(text: str) -> str:
+    """``--goal-cell``: empty, or ``ROW,COL`` (two integers)."""
+    if text.strip():
+        parts = text.split(",")
+        if len(parts) != 2 or not all(p.strip().lstrip("-").isdigit() for p in parts):
+            raise ValueError(f"must be ROW,COL (two integers, e.g. 6,6) or empty; got {text!r}")
+    return text
+
+
 @dataclass
 class Config:
     env: str = flag("PointMaze_Medium-v3", "gymnasium-robotics maze id", check=registered_env)
+    goal_cell: str = flag("", "ROW,COL: every goal in that maze cell, starts anywhere else (empty: a random goal "
+                          "per episode)", check=_goal_cell)
     bc_demos: str = flag("4,16,64", "increasing demo counts for the BC curve", check=_counts)
     demos: int = flag(4, "demonstrations DAgger starts from", range="[1, inf)")
     rounds: int = flag(10, "DAgger rounds", range="[0, inf)")
@@ -115,9 +126,33 @@ def plot_success(curves: dict, path: Path, *, target: float, title: str) -> Path
     return path
 
 
-def make_batched_maze_env(env_id: str, num_envs: int, *, seed: int, max_steps: int):
+def maze_kwargs(env_id: str, cell: str) -> dict:
+    """``gymnasium.make`` arguments that put every episode's goal in the maze cell ``ROW,COL`` (its map with a ``"g"``
+    there: the start is then drawn from the other free cells); ``{}`` for an empty ``cell``."""
+    import copy
+
+    import gymnasium as gym
+    import gymnasium_robotics
+
+    if not cell.strip():
+        return {}
+    gym.register_envs(gymnasium_robotics)
+    maze = copy.deepcopy(gym.spec(env_id).kwargs.get("maze_map"))
+    if maze is None:
+        raise SystemExit(f"--goal-cell: {env_id} has no maze_map to place a goal in: pass a PointMaze id")
+    row, col = (int(x) for x in cell.split(","))
+    if not (0 <= row < len(maze) and 0 <= col < len(maze[0])) or maze[row][col] != 0:
+        free = [(r, c) for r, line in enumerate(maze) for c, v in enumerate(line) if v == 0]
+        raise SystemExit(f"--goal-cell {cell}: not a free cell of {env_id}'s {len(maze)}x{len(maze[0])} map (free "
+                         f"cells: {free})")
+    maze[row][col] = "g"
+    return {"maze_map": maze}
+
+
+def make_batched_maze_env(env_id: str, num_envs: int, *, seed: int, max_steps: int, **gym_kwargs):
     """``num_envs`` copies of a maze goal env in one gymnasium ``SyncVectorEnv`` (autoreset off) behind TorchRL's
-    ``GymWrapper``, with the transforms of :func:`rlblocks.envs.goal_env.make_goal_env`: batch ``[num_envs]``."""
+    ``GymWrapper``, with the transforms of :func:`rlblocks.envs.goal_env.make_goal_env`: batch ``[num_envs]``;
+    ``gym_kwargs`` go to ``gymnasium.make`` (e.g. ``maze_map``)."""
     import gymnasium as gym
     import gymnasium_robotics
     from torchrl.data import Binary, Composite
@@ -131,7 +166,7 @@ def make_batched_maze_env(env_id: str, num_envs: int, *, seed: int, max_steps: i
             return Composite({self.key: Binary(n=1, shape=(num_envs, 1), dtype=torch.bool)}, shape=(num_envs,))
 
     gym.register_envs(gymnasium_robotics)
-    fns = [lambda: gym.make(env_id, continuing_task=False, max_episode_steps=max_steps)] * num_envs
+    fns = [lambda: gym.make(env_id, continuing_task=False, max_episode_steps=max_steps, **gym_kwargs)] * num_envs
     venv = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
     base = GymWrapper(venv)
     base.set_info_dict_reader(BatchedSuccess("success"))
@@ -187,8 +222,9 @@ def main(argv=None, prog: str = "dagger-pointmaze", defaults: dict | None = None
     from rlblocks.imitation import dagger, pointmaze_expert, train_bc
     from rlblocks.imitation.dagger import evaluate_policy, labels_to_reach
 
-    env = make_goal_env(cfg.env, seed=cfg.seed + 1, device=cfg.device, max_episode_steps=cfg.max_steps)
-    batched = make_batched_maze_env(cfg.env, cfg.eval_episodes, seed=cfg.seed + 2, max_steps=cfg.max_steps)
+    maze = maze_kwargs(cfg.env, cfg.goal_cell)
+    env = make_goal_env(cfg.env, seed=cfg.seed + 1, device=cfg.device, max_episode_steps=cfg.max_steps, **maze)
+    batched = make_batched_maze_env(cfg.env, cfg.eval_episodes, seed=cfg.seed + 2, max_steps=cfg.max_steps, **maze)
     expert = pointmaze_expert(env).to(cfg.device)
     obs_dim, act_dim = env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
     log = MetricsCSV(out / "metrics.csv", step="labels")
@@ -228,7 +264,8 @@ def main(argv=None, prog: str = "dagger-pointmaze", defaults: dict | None = None
     actor = make_actor(obs_dim, act_dim, cfg.hidden, cfg.device)
     m = dagger(env, actor, expert, buffer, rounds=cfg.rounds, beta=functools.partial(pow_schedule, cfg.beta),
                frames_per_round=cfg.frames_per_round, backend=cfg.backend, workers=cfg.workers, seed=cfg.seed + 1,
-               make_env=functools.partial(make_goal_env, cfg.env, device=cfg.device, max_episode_steps=cfg.max_steps),
+               make_env=functools.partial(make_goal_env, cfg.env, device=cfg.device, max_episode_steps=cfg.max_steps,
+                                          **maze),
                train_steps=cfg.train_steps, lr=cfg.lr, batch_size=cfg.batch_size, eval_episodes=cfg.eval_episodes,
                eval_max_steps=cfg.max_steps, eval_env=batched, progress=False)
     dg = {"labels": m["labels"].tolist(), "success": m["success_rate"].tolist()}

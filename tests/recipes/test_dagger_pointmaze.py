@@ -72,3 +72,22 @@ def test_workers_without_a_backend_that_has_them_are_refused(tmp_path):
     with pytest.raises(SystemExit, match="pass --backend process"):
         dagger_pointmaze.main(["--out-dir", str(tmp_path / "run"), "--workers", "2"])
     assert not (tmp_path / "run").exists()
+
+
+def test_goal_cell_fixes_every_goal_in_that_cell_and_rejects_walls():
+    from rlblocks.envs.goal_env import make_goal_env
+
+    maze = dagger_pointmaze.maze_kwargs("PointMaze_Medium-v3", "6,6")
+    env = make_goal_env("PointMaze_Medium-v3", seed=0, **maze)
+    scale = env.base_env._env.unwrapped.maze.maze_size_scaling
+    centre = env.base_env._env.unwrapped.maze.cell_rowcol_to_xy((6, 6))
+    goals, starts = [], []
+    for _ in range(20):
+        td = env.reset()
+        goals.append(td["observation"][4:6]), starts.append(td["observation"][:2])
+    goals, starts = torch.stack(goals), torch.stack(starts)
+    assert (goals - torch.as_tensor(centre, dtype=goals.dtype)).abs().max() <= 0.25 * scale + 1e-6  # the goal cell
+    assert starts.std(0).min() > 0.3 * scale  # the starts spread over the maze
+    assert dagger_pointmaze.maze_kwargs("PointMaze_Medium-v3", "") == {}
+    with pytest.raises(SystemExit, match="not a free cell"):
+        dagger_pointmaze.maze_kwargs("PointMaze_Medium-v3", "0,0")
