@@ -6,7 +6,8 @@ Each recipe file holds only what is its own (its ``Config`` fields, its loss, it
 :class:`~rlblocks.losses.OnPolicyUpdate`, then :func:`train_on_policy`. What is TorchRL's is used as it ships:
 ``torchrl.collectors.Collector`` / ``MultiSyncCollector`` / ``RayCollector`` (through
 :func:`rlblocks.collectors.make_collector`), its GAE (the loss's value estimator), its loggers (``--logger``:
-``get_logger``'s csv, tensorboard, wandb, mlflow) and its ``Evaluator`` (:func:`evaluate`).
+``get_logger``'s csv, tensorboard, wandb, mlflow), its ``Evaluator`` (:func:`evaluate`) and its ``timeit`` (each
+batch's seconds of collection, update and weight sync, logged as ``time/collect``, ``time/update``, ``time/sync``).
 
 Checkpoints stay :func:`rlblocks.recipes.common.save_checkpoint`'s: one file replaced atomically, with the global
 RNG states and the CSV row counts, which is what exact ``--resume`` needs (the kill-and-resume test checks it).
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from torchrl import timeit
 from tqdm import tqdm
 
 from rlblocks.collectors.build import make_collector, reseed_collector
@@ -186,8 +188,15 @@ def train_on_policy(cfg: OnPolicyConfig, *, prog: str, name: str, env, actor, lo
         )
         summary["collector_seconds"] = time.perf_counter() - start  # building it (a Ray start: several seconds)
         bar = tqdm(total=frames + remaining, initial=frames, desc=f"{prog} [{name}]", unit="frames")
-        for batch in collector:
-            metrics = update(batch)
+        batches = iter(collector)
+        while True:
+            timeit.reset()  # per batch: where its time went, as time/collect, time/update, time/sync in metrics.csv
+            with timeit("collect"):
+                batch = next(batches, None)
+            if batch is None:
+                break
+            with timeit("update"):
+                metrics = update(batch)
             frames += batch.numel()
             done = batch["next", "done"].squeeze(-1)
             if done.any():
@@ -196,9 +205,10 @@ def train_on_policy(cfg: OnPolicyConfig, *, prog: str, name: str, env, actor, lo
                 curve[1].append(ret)
                 metrics["train_return"] = ret
                 bar.set_postfix(ret=f"{ret:.1f}")
-            log.log(frames, metrics)
+            with timeit("sync"):
+                collector.update_policy_weights_()
+            log.log(frames, {**metrics, **timeit.todict(percall=False, prefix="time")})
             bar.update(batch.numel())
-            collector.update_policy_weights_()
             if (frames // cfg.frames_per_batch) % cfg.checkpoint_every == 0 and frames < cfg.total_frames:
                 checkpoint()
                 # The checkpoint holds weights, optimizer and RNG states, not the envs' (a gym env's state does not

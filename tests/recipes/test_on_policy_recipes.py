@@ -85,12 +85,15 @@ def test_compiled_minibatch_loss_runs(name, tmp_path):
 
 
 def test_metrics_csv_has_a_header_and_a_row_per_batch_equal_to_the_scalar_logs(tmp_path, capsys):
-    main([*TINY, "--total-frames", "384", "--num-envs", "1", "--out-dir", str(tmp_path)], prog="ppo-pendulum")
+    summary = main([*TINY, "--total-frames", "384", "--num-envs", "1", "--out-dir", str(tmp_path)], prog="ppo-pendulum")
     import csv
 
     with (tmp_path / "ppo" / "metrics.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert [int(r["frames"]) for r in rows] == [128, 256, 384]
+    phases = [[float(r[f"time/{k}"]) for k in ("collect", "update", "sync")] for r in rows]  # TorchRL's timeit
+    assert all(t > 0 for row in phases for t in row[:2])
+    assert sum(map(sum, phases)) <= summary["seconds"]  # the phases of the batches lie within the run
     scalar = (tmp_path / "ppo" / "scalars" / "loss_objective.csv").read_text().splitlines()  # TorchRL's: step,value
     assert [float(r["loss_objective"]) for r in rows] == pytest.approx([float(line.split(",")[1]) for line in scalar])
     last = capsys.readouterr().out.strip().splitlines()[-1]  # where everything is, in one line
