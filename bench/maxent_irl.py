@@ -21,8 +21,15 @@ B. Finite horizon ``--horizon`` (gamma 1), state reward r(s) = +1 in the goal, -
    occupancy gap; `imitation` also at its default lr. `imitation` pins gymnasium ~= 0.29, so it runs in its own
    venv (``--venv``, created on first use with ``pip install imitation`` and a CPU torch when one is given).
 
+C. ``--pointmaze SEEDS`` (e.g. ``0-9``): continuous MaxEnt IRL from scratch on PointMaze U-maze instead, the recipe
+   ``maxent-irl-pointmaze`` once per seed (``--jobs`` at a time, each in its own process and out-dir under
+   ``--pointmaze-dir``; further recipe flags after ``--``), then a table of what each seed shows: where the learned
+   reward peaks against the goal cell, the fresh PPO trained on the learned reward alone against the expert, the
+   feature gap first / last against its noise floor; and a PNG of all seeds.
+
 Usage: ``python bench/maxent_irl.py [--demos 1000] [--horizon 20] [--repeats 3] [--venv DIR] [--no-imitation]
-[--out FILE]``.
+[--out FILE]``, or ``python bench/maxent_irl.py --pointmaze 0-9 [--jobs 2] [--pointmaze-dir DIR] [--out FILE]
+[-- RECIPE FLAGS]``.
 """
 
 from __future__ import annotations
@@ -221,6 +228,111 @@ def setting_finite(args):
     return rows, notes
 
 
+def seeds_of(text: str) -> list[int]:
+    """``"0-9"`` or ``"0,3,5"`` -> the seeds."""
+    out = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out += list(range(int(lo), int(hi or lo) + 1))
+    if not out or min(out) < 0:
+        raise SystemExit(f"--pointmaze takes seeds like 0-9 or 0,3,5; got {text!r}")
+    return out
+
+
+def pointmaze_runs(seeds: list[int], folder: Path, jobs: int, extra: list[str]) -> list[dict]:
+    """Run the recipe once per seed (``jobs`` processes at a time); returns each run's summary.json."""
+    folder.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    pending, running, done = list(seeds), {}, {}
+    while pending or running:
+        while pending and len(running) < jobs:
+            seed = pending.pop(0)
+            out = folder / f"seed{seed}"
+            cmd = [sys.executable, "-m", "rlblocks.recipes.maxent_irl_pointmaze", "--seed", str(seed),
+                   "--out-dir", str(out), *extra]
+            log = open(folder / f"seed{seed}.log", "w")
+            running[seed] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log, out)
+        time.sleep(2)
+        for seed, (proc, log, out) in list(running.items()):
+            if proc.poll() is None:
+                continue
+            log.close()
+            del running[seed]
+            if proc.returncode != 0:
+                raise RuntimeError(f"seed {seed} failed (exit {proc.returncode}): see {folder / f'seed{seed}.log'}")
+            done[seed] = json.loads((out / "summary.json").read_text())
+    return [done[s] for s in seeds]
+
+
+def pointmaze_table(runs: list[dict]) -> str:
+    head = ["seed", "reward argmax to goal cell", "within 1 cell", "fresh PPO on learned reward", "expert",
+            "transfer / expert", "IRL policy", "gap first", "gap last (mean of 5)", "noise floor", "wall s"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    def pct(r, key):
+        return f"{r[key]:.0%}" if key in r else "not run"
+
+    for r in runs:
+        lines.append("| " + " | ".join([
+            str(r["seed"]), f"{r['reward_peak_to_goal']:.2f}", "yes" if r["reward_peak_to_goal"] <= 1.0 else "no",
+            pct(r, "transfer_success_rate"), pct(r, "expert_success_rate"),
+            f"{r['transfer_vs_expert']:.2f}" if "transfer_vs_expert" in r else "not run", pct(r, "irl_success_rate"),
+            f"{r['feature_gap_first']:.1f}", f"{r['feature_gap_last']:.1f}",
+            f"{r['feature_gap_noise']:.1f}", f"{r['seconds']:.0f}"]) + " |")
+    peaks = sum(r["reward_peak_to_goal"] <= 1.0 for r in runs)
+    ratios = [r["transfer_vs_expert"] for r in runs if "transfer_vs_expert" in r]
+    transfers = sum(x >= 0.9 for x in ratios)
+    falls = sum(r["feature_gap_last"] < r["feature_gap_first"] for r in runs)
+    lines += ["", f"- reward peak within one cell of the goal: {peaks}/{len(runs)} seeds (claim: >= 8/10)",
+              f"- fresh PPO on the learned reward >= 90% of the expert's success: {transfers}/{len(ratios)} seeds run"
+              + (f"; mean ratio {sum(ratios) / len(ratios):.2f}" if ratios else ""),
+              f"- feature gap falls (last 5 below the first): {falls}/{len(runs)} seeds"]
+    return "\n".join(lines) + "\n"
+
+
+def pointmaze_plot(runs: list[dict], folder: Path, path: Path) -> Path:
+    """All seeds: reward-peak distance to the goal, success (transfer, IRL policy, expert), and the gap curves."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, bx, cx) = plt.subplots(1, 3, figsize=(15, 4.4))
+    seeds = [r["seed"] for r in runs]
+    ax.bar([str(s) for s in seeds], [r["reward_peak_to_goal"] for r in runs],
+           color=["tab:green" if r["reward_peak_to_goal"] <= 1.0 else "tab:red" for r in runs])
+    ax.axhline(1.0, color="black", ls="--", lw=1, label="one cell")
+    ax.set_xlabel("seed")
+    ax.set_title("learned-reward argmax: distance to the goal cell")
+    ax.legend()
+    width = 0.27
+    for k, (key, label) in enumerate((("transfer", "fresh PPO on learned reward"), ("irl", "IRL policy"),
+                                      ("expert", "expert"))):
+        bx.bar(np.arange(len(runs)) + (k - 1) * width, [r.get(f"{key}_success_rate", 0.0) for r in runs], width,
+               label=label)
+    bx.axhline(0.9 * float(np.mean([r.get("expert_success_rate", 1.0) for r in runs])), color="black", ls="--", lw=1,
+               label="90% of expert")
+    bx.set_xticks(np.arange(len(runs)), [str(s) for s in seeds])
+    bx.set_ylim(0, 1.25)
+    bx.set_xlabel("seed")
+    bx.set_title("success rate (deterministic evaluation)")
+    bx.legend(fontsize=7, ncols=2)
+    for r in runs:
+        with open(folder / f"seed{r['seed']}" / "maxent-irl-pointmaze" / "metrics.csv") as f:
+            gap = [float(row["feature_gap"]) for row in csv.DictReader(f)]
+        line, = cx.plot(np.arange(1, len(gap) + 1), gap, alpha=0.6, lw=1)
+        cx.axhline(r["feature_gap_noise"], color=line.get_color(), ls=":", lw=0.8)
+    cx.set_yscale("log")
+    cx.set_xlabel("IRL iteration")
+    cx.set_title("feature gap per seed (dotted: its noise floor)")
+    fig.suptitle(f"MaxEnt IRL from scratch on PointMaze U-maze, {len(runs)} seeds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--demos", type=int, default=1000)
@@ -233,8 +345,27 @@ def main():
     p.add_argument("--venv", default=str(Path(tempfile.gettempdir()) / "rlblocks-imitation-venv"))
     p.add_argument("--no-imitation", action="store_true")
     p.add_argument("--out", default=None, help="also write the markdown table to this file")
+    p.add_argument("--pointmaze", default=None, help="seeds (0-9 or 0,3,5): run the PointMaze recipe instead")
+    p.add_argument("--jobs", type=int, default=1, help="PointMaze runs at a time (processes)")
+    p.add_argument("--pointmaze-dir", default=str(Path(tempfile.gettempdir()) / "maxent-irl-pointmaze-bench"))
+    p.add_argument("recipe_flags", nargs="*", help="after --: flags for every PointMaze run")
     args = p.parse_args()
     torch.set_num_threads(1)
+    if args.pointmaze is not None:
+        folder = Path(args.pointmaze_dir)
+        start, load = time.perf_counter(), os.getloadavg()[0]
+        runs = pointmaze_runs(seeds_of(args.pointmaze), folder, max(1, args.jobs), args.recipe_flags)
+        png = pointmaze_plot(runs, folder, folder / "maxent_irl_pointmaze_seeds.png")
+        text = (f"Command: `python bench/maxent_irl.py --pointmaze {args.pointmaze} --jobs {args.jobs}"
+                + (f" -- {' '.join(args.recipe_flags)}" if args.recipe_flags else "") + "`; "
+                f"load average (1 min) before / after: {load:.1f} / {os.getloadavg()[0]:.1f} on {os.cpu_count()} "
+                f"cores; "
+                f"wall {time.perf_counter() - start:.0f} s\n\n"
+                + pointmaze_table(runs) + f"- plot: {png}\n")
+        print(text)
+        if args.out:
+            Path(args.out).write_text(text)
+        return
     rows_a, notes = setting_discounted(args)
     rows_b, notes_b = setting_finite(args)
     notes.update(notes_b)

@@ -16,7 +16,7 @@ from .lerobot import (
     write_lerobot,
 )
 from .maxent_irl import empirical_visitation, expert_feature_expectations, maxent_irl, maxent_irl_objective
-from .maxent_irl_continuous import discounted_returns, feature_expectations, maxent_irl_continuous, ppo_update
+from .maxent_irl_continuous import discounted_returns, feature_expectations, maxent_irl_continuous
 from .maxent_irl_features import (
     LinearReward,
     QuadraticFeatures,
@@ -39,7 +39,6 @@ __all__ = [
     "feature_expectations",
     "maxent_irl_continuous",
     "maxent_irl_loss",
-    "ppo_update",
     "projected_ascent_step",
     "BCLoss",
     "GOAL_ENV_KEY_MAP",

@@ -15,18 +15,23 @@ search):
 
 1. inner loop, ``policy_steps`` times: collect a batch of whole episodes with the Collector, whose env carries a
    :class:`rlblocks.collectors.learned_reward.LearnedReward` transform writing ``r_theta`` as the reward, and
-   improve the policy on it (e.g. :func:`ppo_update` around :class:`rlblocks.losses.PPOLoss`; its entropy bonus
-   makes the policy approximately the MaxEnt-optimal one);
+   improve the policy on it (e.g. ``OnPolicyUpdate`` around ``PPOLoss``, both in :mod:`rlblocks.losses`; its
+   entropy bonus makes the policy approximately the MaxEnt-optimal one);
 2. outer step: ``theta <- theta + lr (mu_E - mu_pi)`` with ``mu_E`` from the demonstrations and ``mu_pi`` from the
    last batch: either Adam on the loss :func:`maxent_irl_loss` (``reward_rule="adam"``), or the plain projected
    gradient step :func:`~rlblocks.imitation.maxent_irl_features.projected_ascent_step` of the L2- / norm-ball-
    regularised MaxEnt dual (``reward_rule="gradient"``), whose steps shrink with the gap instead of moving
    noise-level weights by ``lr`` each time.
 
+The reward step may read the last ``replay`` batches (policy samples of several recent policies, as guided cost
+learning keeps its background samples), weighted by their own samplers' ``exp(R_theta - log q)`` with
+``importance_weights``.
+
 The alternation is a two-player game (reward ascends the likelihood, policy ascends the reward) whose last iterate
 need not settle. ``keep_best=policy`` returns the iterate (policy and reward together) with the smallest feature
 gap ``||mu_E - mu_pi||``, a criterion computed from demonstrations and samples alone (the true reward is never
-read), as in apprenticeship learning's selection among iterates (Abbeel & Ng 2004, section 3).
+read), as in apprenticeship learning's selection among iterates (Abbeel & Ng 2004, section 3); ``average_last=k``
+returns the mean of the last ``k`` reward iterates instead (the game's average strategy).
 
 The pure math (episode sums, feature maps, the loss) lives in :mod:`rlblocks.imitation.maxent_irl_features`.
 """
@@ -41,9 +46,15 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
-from .maxent_irl_features import discounted_episode_sums, episode_index, maxent_irl_loss, projected_ascent_step
+from .maxent_irl_features import (
+    discounted_episode_sums,
+    episode_index,
+    feature_gap_noise_floor,
+    maxent_irl_loss,
+    projected_ascent_step,
+)
 
-__all__ = ["as_episode_rows", "discounted_returns", "feature_expectations", "maxent_irl_continuous", "ppo_update"]
+__all__ = ["as_episode_rows", "discounted_returns", "feature_expectations", "maxent_irl_continuous"]
 
 
 def as_episode_rows(data, *, done_key: NestedKey = ("next", "done"), episode_key: NestedKey = "episode"
@@ -51,15 +62,18 @@ def as_episode_rows(data, *, done_key: NestedKey = ("next", "done"), episode_key
     """Demonstrations or collector data as time-ordered rows ``[R, T]`` and their episode ends ``done [R, T]``.
 
     ``data`` is a TensorDict ``[N]`` (frames in time order, e.g. a LeRobot buffer's ``rb[:]``) or ``[R, T]`` (a
-    Collector batch with ``reset_at_each_iter=True``: every row starts at a reset), or a TorchRL replay buffer (its
+    Collector batch with ``reset_at_each_iter=True``: every row starts at a reset; leading dims beyond two, e.g.
+    ``[workers, R, T]``, are merged into the rows), or a TorchRL replay buffer (its
     storage in order). An episode ends after ``done_key`` or where ``episode_key`` (if present) changes.
     """
     if hasattr(data, "storage") and hasattr(data, "__len__") and not isinstance(data, TensorDictBase):
         data = data.storage[: len(data)]
     if not isinstance(data, TensorDictBase):
         raise TypeError(f"demonstrations must be a TensorDict or a TorchRL replay buffer; got {type(data).__name__}")
-    if data.batch_dims not in (1, 2):
-        raise ValueError(f"data needs batch [N] or [R, T]; got {tuple(data.batch_size)}")
+    if data.batch_dims == 0:
+        raise ValueError(f"data needs batch [N], [R, T] or [..., R, T]; got {tuple(data.batch_size)}")
+    if data.batch_dims > 2:  # e.g. [workers, envs, T] from a multi-worker collector: rows are rows
+        data = data.reshape(-1, data.shape[-1])
     rows = data.unsqueeze(0) if data.batch_dims == 1 else data
     done = rows.get(done_key, None)
     if done is None:
@@ -100,37 +114,6 @@ def discounted_returns(data, reward_fn: Callable, *, gamma: float, observation_k
     return discounted_episode_sums(r.unsqueeze(-1), done, gamma).squeeze(-1)
 
 
-def ppo_update(loss_module: nn.Module, optimizer: torch.optim.Optimizer, *, epochs: int = 10,
-               minibatch_size: int = 64, max_grad_norm: float | None = 0.5) -> Callable[[TensorDictBase], dict]:
-    """The inner policy-optimisation step: GAE once per batch, then ``epochs`` passes of shuffled minibatches.
-
-    ``loss_module`` is one of our losses (e.g. :class:`rlblocks.losses.PPOLoss` with a value estimator made by
-    ``make_value_estimator``) or TorchRL's; every ``loss_*`` entry is summed and descended. Returns
-    ``update(batch) -> {name: float}`` (the last minibatch's scalar outputs).
-    """
-    if epochs < 1 or minibatch_size < 1:
-        raise ValueError(f"epochs and minibatch_size must be >= 1; got {epochs}, {minibatch_size}")
-    params = [p for g in optimizer.param_groups for p in g["params"]]
-
-    def update(batch: TensorDictBase) -> dict:
-        with torch.no_grad():
-            loss_module.value_estimator(batch)
-        flat = batch.reshape(-1)
-        out = {}
-        for _ in range(epochs):
-            for idx in torch.randperm(flat.shape[0], device=flat.device).split(minibatch_size):
-                out = loss_module(flat[idx])
-                total = sum(v for k, v in out.items() if k.startswith("loss_"))
-                optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                if max_grad_norm:
-                    torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
-                optimizer.step()
-        return {k: float(v.detach()) for k, v in out.items() if v.numel() == 1}
-
-    return update
-
-
 def _episode_stat(rows: TensorDictBase, done: Tensor, key: NestedKey, how: str) -> float:
     x = rows.get(key).reshape(*done.shape, -1)[..., 0]
     if how == "sum":
@@ -163,7 +146,8 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
                           importance_weights: bool = False, observation_key: NestedKey = "observation",
                           action_key: NestedKey = "action", done_key: NestedKey = ("next", "done"),
                           log_prob_key: NestedKey = "action_log_prob", true_reward_key: NestedKey | None = None,
-                          success_key: NestedKey | None = ("next", "success"),
+                          success_key: NestedKey | None = ("next", "success"), replay: int = 1,
+                          average_last: int = 0,
                           callback: Callable[[int, Mapping], None] | None = None) -> TensorDict:
     """Run the alternation of the module docstring and return its per-iteration metrics.
 
@@ -173,7 +157,8 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
             transform); it must yield ``iterations * policy_steps`` batches.
         reward_model: ``r_theta(observation, action) -> [...]`` (e.g. :class:`LinearReward`), trained in place.
         demonstrations: the expert's episodes (a TensorDict or a replay buffer, e.g. from ``load_lerobot``).
-        policy_update: ``update(batch) -> {name: value}``, one policy-optimisation step (e.g. :func:`ppo_update`).
+        policy_update: ``update(batch) -> {name: value}``, one policy-optimisation step (e.g.
+            ``rlblocks.losses.OnPolicyUpdate``).
         gamma: the discount of the feature expectations (use the policy optimiser's).
         iterations: reward updates (outer loop). policy_steps: collected batches and policy updates per iteration.
         reward_optimizer: for ``reward_rule="adam"``; default Adam(lr, weight_decay) over ``reward_model``'s
@@ -188,6 +173,13 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
             ``log_prob_key`` (guided cost learning); default False (uniform: the gradient is ``mu_E - mu_pi``).
         true_reward_key: where the batch keeps the env's own reward (``LearnedReward(..., original_key=...)``).
         success_key: a success flag read at each episode's last step, when the batch has it.
+        replay: the reward step reads the episodes of the last ``replay`` iterations' batches (a replay of policy
+            samples, as guided cost learning keeps its background samples; default 1: the last batch only). Older
+            episodes keep the ``log_prob_key`` of the policy that drew them, so with ``importance_weights`` each is
+            weighted by its own sampler's ``exp(R_theta - log q)``.
+        average_last: at the end, set the reward to the mean of its last ``average_last`` iterates' parameters
+            (iterate averaging, as the game's average strategy converges where the last iterate may cycle:
+            Syed & Schapire 2008; default 0: keep the last). Not with ``keep_best``.
         callback: called as ``callback(i, metrics)`` after each iteration (progress bars, loggers).
 
     Returns:
@@ -195,7 +187,8 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
         ``feature_gap_inf`` (L-inf), ``reward_norm`` (L2 of the reward's parameters after it), ``irl_loss``,
         ``policy_learned_return`` / ``expert_learned_return`` (mean discounted ``R_theta``), and when available
         ``true_return`` (mean undiscounted return of the env's reward), ``success_rate`` and the policy update's
-        scalars (prefixed ``policy/``).
+        scalars (prefixed ``policy/``). With features: ``feature_gap_noise``, the gap a policy equal to the expert
+        would show with as many episodes (:func:`~rlblocks.imitation.maxent_irl_features.feature_gap_noise_floor`).
     """
     if iterations < 1 or policy_steps < 1:
         raise ValueError(f"iterations and policy_steps must be >= 1; got {iterations}, {policy_steps}")
@@ -204,6 +197,10 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
                          "expectations count time from each episode's start")
     if reward_rule not in ("adam", "gradient"):
         raise ValueError(f"reward_rule must be 'adam' or 'gradient'; got {reward_rule!r}")
+    if replay < 1 or average_last < 0:
+        raise ValueError(f"replay must be >= 1 and average_last >= 0; got {replay}, {average_last}")
+    if average_last and keep_best is not None:
+        raise ValueError("average_last and keep_best each choose the returned reward: pass one of them")
     if reward_rule == "gradient" and reward_optimizer is not None:
         raise ValueError("reward_rule='gradient' takes its own step: drop reward_optimizer= (or use 'adam')")
     features = getattr(reward_model, "features", None) if features is None else features
@@ -217,8 +214,12 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
     expert_rows, expert_done = as_episode_rows(demonstrations, done_key=done_key)
     expert_rows = expert_rows.select(*(k for k in (observation_key, action_key) if k in expert_rows.keys(True)))
     expert_rows.set(done_key, expert_done)
-    mu_e = None if features is None else feature_expectations(expert_rows, features, gamma=gamma, **keys)
-    batches, history = iter(collector), []
+    mu_e, expert_sums = None, None
+    if features is not None:
+        expert_sums = discounted_episode_sums(_call(features, expert_rows, observation_key, action_key),
+                                              expert_done, gamma)
+        mu_e = expert_sums.mean(0)
+    batches, history, recent, iterates = iter(collector), [], [], []
     for i in range(iterations):
         policy_metrics = {}
         for step in range(policy_steps):
@@ -237,15 +238,16 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
                 policy_state = copy.deepcopy(keep_best.state_dict())
             policy_metrics = {f"policy/{k}": v for k, v in policy_update(batch).items()}
             collector.update_policy_weights_()
-        # outer step on the last batch (collected by the policy before its last update)
+        # outer step on the last batch (collected by the policy before its last update), and `replay - 1` older ones
         policy_rows = rows.select(*(k for k in (observation_key, action_key, log_prob_key) if k in rows.keys(True)))
         policy_rows.set(done_key, done)
+        recent = [*recent, policy_rows][-replay:]
         r_e = discounted_returns(expert_rows, reward_model, gamma=gamma, **keys)
-        r_pi = discounted_returns(policy_rows, reward_model, gamma=gamma, **keys)
+        r_pi = torch.cat([discounted_returns(b, reward_model, gamma=gamma, **keys) for b in recent])
         log_q = None
         if importance_weights:
-            lp = policy_rows.get(log_prob_key).reshape(*done.shape, -1).sum(-1)
-            log_q = discounted_episode_sums(lp.unsqueeze(-1), done, 1.0).squeeze(-1)
+            log_q = torch.cat([discounted_episode_sums(b.get(log_prob_key).reshape(*b.batch_size, -1).sum(-1,
+                               keepdim=True), b.get(done_key), 1.0).squeeze(-1) for b in recent])
         loss = maxent_irl_loss(r_e, r_pi, log_q)
         reward_state = copy.deepcopy(reward_model.state_dict()) if keep_best is not None else None
         if reward_rule == "adam":
@@ -259,13 +261,20 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
         if mu_e is not None:
             with torch.no_grad():
                 gap = mu_e - feature_expectations(policy_rows, features, gamma=gamma, **keys)
-            m.update(feature_gap=float(gap.norm()), feature_gap_inf=float(gap.abs().max()))
+            m.update(feature_gap=float(gap.norm()), feature_gap_inf=float(gap.abs().max()),
+                     feature_gap_noise=feature_gap_noise_floor(expert_sums, episode_index(done)[2]))
             if keep_best is not None and m["feature_gap"] < best[0]:
                 best = (m["feature_gap"], i, policy_state, reward_state)
         m["reward_norm"] = float(torch.sqrt(sum((p.detach() ** 2).sum() for p in params)))
+        if average_last:
+            iterates = [*iterates, [p.detach().clone() for p in params]][-average_last:]
         history.append(m)
         if callback is not None:
             callback(i, m)
+    if average_last:
+        with torch.no_grad():
+            for j, p in enumerate(params):
+                p.copy_(torch.stack([it[j] for it in iterates]).mean(0))
     if keep_best is not None:
         keep_best.load_state_dict(best[2])
         reward_model.load_state_dict(best[3])

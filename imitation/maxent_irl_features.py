@@ -29,8 +29,9 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
-__all__ = ["LinearReward", "QuadraticFeatures", "RBFFeatures", "StateActionFeatures", "discounted_episode_sums",
-           "episode_index", "maxent_irl_loss", "projected_ascent_step"]
+__all__ = ["ConcatFeatures", "LinearReward", "QuadraticFeatures", "RBFFeatures", "StateActionFeatures",
+           "discounted_episode_sums", "episode_index", "feature_gap_noise_floor", "maxent_irl_loss",
+           "projected_ascent_step"]
 
 
 def episode_index(done: Tensor) -> tuple[Tensor, Tensor, int]:
@@ -90,6 +91,22 @@ def maxent_irl_loss(expert_returns: Tensor, policy_returns: Tensor, policy_log_q
     return log_z - expert_returns.mean()
 
 
+def feature_gap_noise_floor(expert_sums: Tensor, policy_episodes: int) -> float:
+    """The feature gap a policy equal to the expert would still show: ``sqrt(tr Sigma (1/N + 1/M))``.
+
+    ``expert_sums [N, F]`` are the demonstrations' per-episode discounted feature sums (``Sigma`` their
+    covariance); ``M = policy_episodes`` the episodes behind each ``mu_pi``. For independent means of ``N`` and
+    ``M`` episodes of one distribution, ``E ||mu_N - mu_M||^2 = tr(Sigma) (1/N + 1/M)``: gaps below this are noise.
+    """
+    if expert_sums.dim() != 2 or expert_sums.shape[0] < 2:
+        raise ValueError(f"expert_sums must be [N >= 2 episodes, F]; got {tuple(expert_sums.shape)}")
+    if policy_episodes < 1:
+        raise ValueError(f"policy_episodes must be >= 1; got {policy_episodes}")
+    n = expert_sums.shape[0]
+    trace = float(expert_sums.var(0, unbiased=True).sum())
+    return math.sqrt(trace * (1.0 / n + 1.0 / policy_episodes))
+
+
 def projected_ascent_step(theta: Tensor, grad: Tensor, *, lr: float, weight_decay: float = 0.0,
                           max_norm: float | None = None) -> Tensor:
     """One step of projected gradient ascent on the L2-regularised MaxEnt log-likelihood (returns the new theta):
@@ -126,9 +143,12 @@ class RBFFeatures(nn.Module):
         sigma: the common width.
         dims: the observation entries read (default the first ``d``).
         normalize: divide by the sum over the centres (default False).
+        relative_to: entries subtracted from ``s[..., dims]`` first (e.g. the goal's, for features of the
+            displacement ``position - goal``); default None.
     """
 
-    def __init__(self, centers: Tensor, sigma: float, *, dims: Sequence[int] | None = None, normalize: bool = False):
+    def __init__(self, centers: Tensor, sigma: float, *, dims: Sequence[int] | None = None, normalize: bool = False,
+                 relative_to: Sequence[int] | None = None):
         super().__init__()
         centers = torch.as_tensor(centers, dtype=torch.float32)
         if centers.dim() != 2 or sigma <= 0:
@@ -137,19 +157,23 @@ class RBFFeatures(nn.Module):
         if len(dims) != centers.shape[1]:
             raise ValueError(f"dims {dims} must name one observation entry per centre coordinate ({centers.shape[1]})")
         self.register_buffer("centers", centers)
+        if relative_to is not None and len(relative_to) != len(dims):
+            raise ValueError(f"relative_to {list(relative_to)} must name one entry per dim in {dims}")
         self.register_buffer("dims", torch.as_tensor(dims, dtype=torch.long))
+        self.register_buffer("relative_to", None if relative_to is None else torch.as_tensor(relative_to).long())
         self.sigma, self.normalize = float(sigma), bool(normalize)
 
     @classmethod
     def grid(cls, low: Sequence[float], high: Sequence[float], num: Sequence[int], *, sigma: float | None = None,
-             dims: Sequence[int] | None = None, normalize: bool = False) -> RBFFeatures:
+             dims: Sequence[int] | None = None, normalize: bool = False,
+             relative_to: Sequence[int] | None = None) -> RBFFeatures:
         """Centres on a regular grid over the box ``[low, high]`` with ``num[i]`` points along axis ``i``; the
         default width is the grid spacing along the first axis."""
         axes = [torch.linspace(lo, hi, n) for lo, hi, n in zip(low, high, num, strict=True)]
         centers = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
         if sigma is None:
             sigma = (high[0] - low[0]) / max(num[0] - 1, 1)
-        return cls(centers, sigma, dims=dims, normalize=normalize)
+        return cls(centers, sigma, dims=dims, normalize=normalize, relative_to=relative_to)
 
     @property
     def num_features(self) -> int:
@@ -157,9 +181,25 @@ class RBFFeatures(nn.Module):
 
     def forward(self, observation: Tensor) -> Tensor:
         x = observation[..., self.dims].to(self.centers.dtype)
+        if self.relative_to is not None:
+            x = x - observation[..., self.relative_to].to(self.centers.dtype)
         d2 = ((x.unsqueeze(-2) - self.centers) ** 2).sum(-1)
         logits = -d2 / (2 * self.sigma**2)
         return torch.softmax(logits, -1) if self.normalize else torch.exp(logits)
+
+
+class ConcatFeatures(nn.Module):
+    """``phi(s) = concat(phi_1(s), phi_2(s), ...)``: several feature maps of the observation side by side."""
+
+    def __init__(self, *maps: nn.Module):
+        super().__init__()
+        if not maps or any(getattr(m, "num_features", None) is None for m in maps):
+            raise ValueError("ConcatFeatures needs one or more feature maps, each with a num_features")
+        self.maps = nn.ModuleList(maps)
+        self.num_features = sum(int(m.num_features) for m in maps)
+
+    def forward(self, observation: Tensor) -> Tensor:
+        return torch.cat([m(observation) for m in self.maps], -1)
 
 
 class QuadraticFeatures(nn.Module):

@@ -1,30 +1,43 @@
-"""maxent-irl-pointmaze: continuous MaxEnt IRL from LeRobot demonstrations on PointMaze (U-maze, fixed goal).
+"""maxent-irl-pointmaze: continuous MaxEnt IRL from LeRobot demonstrations on PointMaze (U-maze), from scratch.
 
 The scripted expert (``pointmaze_expert``: shortest-path waypoints + PD, Gaussian action noise) is recorded as a
 LeRobot v3.0 dataset (or an existing one is given with ``--dataset``) and read back with ``load_lerobot``. The task
 is ``PointMaze_UMaze-v3`` with the start and goal cells fixed (``--start`` / ``--goal``, row,col of the 5x5 map),
-``continuing_task=True`` (the ball may stay at the goal; the env pays 1 per step within 0.45 of it) and
-``--max-steps`` steps per episode. Continuous MaxEnt IRL (``maxent_irl_continuous``; Ziebart et al. 2008, Finn et
-al. 2016) fits a linear reward on normalised RBF features of the ball's (x, y); the inner loop is PPO
-(``rlblocks.losses.PPOLoss``) on the learned reward, which a ``LearnedReward`` transform writes into the collector's
-env (the env's own reward kept as ``true_reward``, never trained on; with ``--backend process`` or ``ray`` it labels
-each batch in this process instead, as the batch arrives: the same values up to float rounding). The actor is
-warm-started by BC on the same demonstrations (``--bc-steps``, 0 to start from scratch), the reward takes plain
-gradient steps ``theta += lr (mu_E - mu_pi)`` (``--reward-rule gradient``; optional L2 / norm ball) and the iterate
-with the smallest feature gap is returned (``--keep-best``; a data-only criterion). Reports the feature-expectation
-gap over iterations and the success rate (at the goal at the episode's end) and true return of the BC start, the IRL
-policy and the expert; CSV log, a PNG of the learned reward over the maze next to the true goal, and the curves.
+``continuing_task=True`` (the ball may stay at the goal; the env pays 1 per step within 0.45 of it, its success
+test) and ``--max-steps`` steps per episode.
 
-    rlblocks run maxent-irl-pointmaze --seed 1 --eval-episodes 20
+Continuous MaxEnt IRL (``maxent_irl_continuous``; Ziebart et al. 2008, Finn et al. 2016) fits a reward linear in
+normalised RBF features of the ball's (x, y) (``--rbf-grid`` centres per axis over the maze's free area; with
+``--goal-rbf`` one more RBF of the ball's offset from the goal), from ``theta = 0`` and a fresh policy (no BC warm
+start unless ``--bc-steps``). Each iteration collects ``--policy-steps`` batches of ``--episodes-per-batch`` whole
+episodes on the current reward and takes a PPO step on each (``rlblocks.losses.PPOLoss``, advantages normalised
+per minibatch, so that the growing reward scale does not change the actor's step: without it the inner policy
+collapsed mid-run), then one reward step ``theta += lr (mu_E - mu_pi)`` (``--reward-rule gradient``). The feature
+counts are undiscounted by default (``--irl-gamma 1``, Ziebart's finite-horizon counts): the expert's ~70 steps at
+the goal then outweigh its passage through each corridor cell, where with 0.99 they did not and the reward kept
+bumps along the corridor that trapped a fresh learner. The episodes of a batch run side by side in one
+``VectorGymEnv`` (one TorchRL call steps them all), with a ``LearnedReward`` transform writing ``r_theta`` as the
+reward (the env's own kept as ``true_reward``, never trained on; with ``--backend process`` or ``ray`` the reward
+labels each batch in this process instead).
+
+Then the claim is checked: a fresh PPO agent is trained on the learned reward alone (``--transfer-batches``, env
+reward removed) and evaluated with the IRL policy and the expert (success = at the goal at the episode's end,
+deterministic actions). Outputs: CSV logs, ``summary.json`` and a PNG with the learned reward over the maze (goal
+and argmax marked), the feature-expectation gap against its noise floor (the gap a policy equal to the expert
+would show with as many episodes), and the success rates.
+
+    rlblocks run maxent-irl-pointmaze --seed 1
 """
 
 from __future__ import annotations
 
-import copy
+import json
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -41,7 +54,9 @@ from rlblocks.recipes.common import (
 )
 
 ENV_ID = "PointMaze_UMaze-v3"
+FLAT_ENV_ID = "rlblocks/PointMazeFlat-v3"  # ENV_ID with the goal env's flat observation, for VectorGymEnv
 UMAZE = [[1, 1, 1, 1, 1], [1, 0, 0, 0, 1], [1, 1, 1, 0, 1], [1, 0, 0, 0, 1], [1, 1, 1, 1, 1]]
+SUCCESS_RADIUS = 0.45  # gymnasium-robotics' PointMaze: success and the sparse reward within this of the goal
 
 
 @dataclass
@@ -54,28 +69,36 @@ class Config:
     max_steps: int = flag(150, "steps per episode", range="[1, inf)")
     iterations: int = flag(40, "reward updates (outer loop)", range="[1, inf)")
     policy_steps: int = flag(2, "PPO batches per reward update (inner loop)", range="[1, inf)")
-    episodes_per_batch: int = flag(4, "whole episodes per collected batch", range="[1, inf)")
+    episodes_per_batch: int = flag(16, "whole episodes per collected batch (side by side)", range="[1, inf)")
     reward_rule: str = flag("gradient", "reward step: 'adam' or 'gradient' (projected)", choices=("adam", "gradient"))
     reward_lr: float = flag(0.05, "step size of the reward weights", range="(0, inf)")
     reward_l2: float = flag(0.0, "L2 penalty on the reward weights (weight decay)", range="[0, inf)")
     reward_max_norm: float = flag(0.0, "radius of the reward-weight ball (0: none)", range="[0, inf)")
-    keep_best: bool = flag(True, "return the iterate with the smallest feature gap")
-    bc_steps: int = flag(2000, "BC warm start of the actor on the demos (0: none)", range="[0, inf)")
+    replay: int = flag(1, "policy batches (the last ones) each reward step reads", range="[1, inf)")
+    importance_weights: bool = flag(False, "weight those episodes by exp(R - log q) (guided cost learning)")
+    average_last: int = flag(0, "return the mean of the last N reward iterates (0: the last one)", range="[0, inf)")
+    keep_best: bool = flag(False, "return the iterate with the smallest feature gap (not with --average-last)")
+    bc_steps: int = flag(0, "BC warm start of the actor on the demos (0: none, learn from scratch)", range="[0, inf)")
     bc_lr: float = flag(3e-3, "Adam learning rate of the BC warm start", range="(0, inf)")
     rbf_grid: int = flag(7, "RBF centres per axis over the maze's free area", range="[1, inf)")
-    gamma: float = flag(0.99, "discount (feature expectations and PPO)", range="(0, 1]")
-    lr: float = flag(3e-4, "PPO Adam learning rate", range="(0, inf)")
+    goal_rbf: float = flag(0.0, "width of one more RBF, of the ball's offset from the goal (0: none)",
+                           range="[0, inf)")
+    irl_gamma: float = flag(1.0, "discount of the feature counts (1: Ziebart's undiscounted counts)", range="(0, 1]")
+    gamma: float = flag(0.99, "PPO discount", range="(0, 1]")
+    lr: float = flag(1e-3, "PPO Adam learning rate", range="(0, inf)")
     epochs: int = flag(5, "PPO epochs per batch", range="[1, inf)")
-    minibatch_size: int = flag(100, "PPO minibatch size", range="[1, inf)")
+    minibatch_size: int = flag(600, "PPO minibatch size", range="[1, inf)")
     entropy_coeff: float = flag(1e-3, "PPO entropy bonus (the MaxEnt policy's entropy)", range="[0, inf)")
     hidden: int = flag(64, "width of the actor's and critic's two hidden layers", range="[1, inf)")
-    eval_episodes: int = flag(20, "deterministic evaluation episodes (IRL policy, expert)", range="[0, inf)",
-        shapes_run=False)
+    transfer_batches: int = flag(60, "batches of a fresh PPO on the learned reward alone (0: skip)",
+                                 range="[0, inf)")
+    eval_episodes: int = flag(20, "deterministic evaluation episodes (each policy, expert)", range="[0, inf)",
+                              shapes_run=False)
     backend: str = flag("direct", BACKEND_HELP, check=valid_backend, shapes_run=False)
     workers: int = flag(1, WORKERS_HELP + "; --episodes-per-batch a multiple of it", range="[1, inf)")
     seed: int = flag(0, "random seed", range="[0, inf)")
-    out_dir: str = flag("outputs/maxent-irl-pointmaze", "CSV log, checkpoint, PNG, recorded demos")
-    resume: bool = flag(False, "continue the run in --out-dir after its BC warm start or its IRL loop (same settings)")
+    out_dir: str = flag("outputs/maxent-irl-pointmaze", "CSV logs, summary, checkpoint, PNG, recorded demos")
+    resume: bool = flag(False, "continue the run in --out-dir after its last finished phase (same settings)")
     overwrite: bool = flag(False, "replace the run in --out-dir (only the files this recipe writes)")
 
 
@@ -88,6 +111,12 @@ def maze_map(start: str, goal: str) -> list:
             raise SystemExit(f"cell {text!r} is not a free cell of the U-maze {UMAZE}")
         m[i][j] = mark
     return m
+
+
+def cell_center(text: str) -> torch.Tensor:
+    """The (x, y) centre of cell 'row,col' of the 5x5 map (cell size 1)."""
+    i, j = (int(v) for v in text.split(","))
+    return torch.tensor([j - 2.0, 2.0 - i])
 
 
 def make_env(cfg: Config, seed: int, reward=None):
@@ -103,6 +132,45 @@ def make_env(cfg: Config, seed: int, reward=None):
     return env
 
 
+def flat_pointmaze(**kwargs):
+    """``gymnasium.make(ENV_ID, **kwargs)`` observing ``concat(observation, desired_goal)`` (float32, 6 dims): the
+    layout of :func:`make_env` (``make_goal_env``'s) and of the demonstrations, as a Box env for VectorGymEnv."""
+    import gymnasium as gym
+    import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+
+    class FlatGoal(gym.ObservationWrapper):
+        def __init__(self, env):
+            super().__init__(env)
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (6,), np.float32)
+
+        def observation(self, obs):
+            return np.concatenate([obs["observation"], obs["desired_goal"]]).astype(np.float32)
+
+    return FlatGoal(gym.make(ENV_ID, **kwargs))
+
+
+def make_train_env(cfg: Config, seed: int, copies: int, reward=None):
+    """``copies`` episodes side by side in one ``VectorGymEnv`` (the env of :func:`make_env` without its success
+    flag: in this continuing task the env's reward, kept as ``true_reward``, is 1 exactly where it succeeds)."""
+    import gymnasium as gym
+    from torchrl.envs import TransformedEnv
+
+    from rlblocks.collectors import VectorGymEnv
+    from rlblocks.collectors.learned_reward import LearnedReward
+
+    if FLAT_ENV_ID not in gym.registry:
+        gym.register(FLAT_ENV_ID, entry_point=f"{__name__}:flat_pointmaze")
+    env = VectorGymEnv(FLAT_ENV_ID, copies, maze_map=maze_map(cfg.start, cfg.goal), continuing_task=True,
+                       reset_target=False, max_episode_steps=cfg.max_steps)
+    env.set_seed(seed)
+    if reward is not None:
+        env = TransformedEnv(env, LearnedReward(reward, original_key="true_reward"))
+        env.train()
+    return env
+
+
 def make_actor_critic(obs_dim: int, act_dim: int, hidden: int):
     """A Gaussian actor (state-independent log-std) and a state-value critic, both two tanh layers."""
     from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
@@ -115,6 +183,30 @@ def make_actor_critic(obs_dim: int, act_dim: int, hidden: int):
     critic = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=[hidden, hidden],
                                activation_class=torch.nn.Tanh), in_keys=["observation"])
     return actor, critic
+
+
+def make_ppo(cfg: Config, actor, critic):
+    """``update(batch)``: GAE, then ``--epochs`` of ``--minibatch-size`` PPO steps (advantages normalised)."""
+    from torchrl.objectives import ValueEstimators
+
+    from rlblocks.losses import OnPolicyUpdate, PPOLoss
+
+    loss = PPOLoss(actor, critic, entropy_coeff=cfg.entropy_coeff, normalize_advantage=True, functional=False)
+    loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=0.95)
+    return OnPolicyUpdate(loss, torch.optim.Adam(loss.parameters(), lr=cfg.lr), epochs=cfg.epochs,
+                          minibatch_size=cfg.minibatch_size, max_grad_norm=0.5)
+
+
+def rbf_features(cfg: Config):
+    """Normalised RBFs on an ``--rbf-grid`` square grid over the free area's (x, y), width one spacing; with
+    ``--goal-rbf`` one more (plain) RBF of the ball's offset from the goal (observation entries 4, 5)."""
+    from rlblocks.imitation.maxent_irl_features import ConcatFeatures, RBFFeatures, StateActionFeatures
+
+    maze = RBFFeatures.grid([-1.5, -1.5], [1.5, 1.5], [cfg.rbf_grid] * 2, dims=[0, 1], normalize=True)
+    if not cfg.goal_rbf:
+        return StateActionFeatures(maze)
+    return StateActionFeatures(ConcatFeatures(maze, RBFFeatures(torch.zeros(1, 2), cfg.goal_rbf, dims=[0, 1],
+                                                                relative_to=[4, 5])))
 
 
 def find_demos(cfg: Config, out: Path, recorded: dict | None = None, replacing: bool = False) -> tuple[Path, bool]:
@@ -148,11 +240,13 @@ def record_expert(cfg: Config, root: Path) -> Path:
 
 
 def reward_map(reward, cfg: Config, n: int = 101):
-    """The learned reward on an ``n x n`` grid over the maze's (x, y) plane, NaN in walls: ``(xx, yy, r)``."""
+    """The learned reward on an ``n x n`` grid over the maze's (x, y) plane (at rest, the goal at its cell's centre),
+    NaN in walls: ``(xx, yy, r)``."""
     xs = torch.linspace(-2.5, 2.5, n)
     xx, yy = torch.meshgrid(xs, xs, indexing="xy")
     obs = torch.zeros(*xx.shape, 6)
     obs[..., 0], obs[..., 1] = xx, yy
+    obs[..., 4:6] = cell_center(cfg.goal)
     with torch.no_grad():
         r = reward(obs, torch.zeros(*xx.shape, 2))
     wall = torch.tensor([[c == 1 for c in row] for row in maze_map(cfg.start, cfg.goal)])
@@ -161,36 +255,81 @@ def reward_map(reward, cfg: Config, n: int = 101):
     return xx, yy, torch.where(wall[i, j], torch.nan, r)
 
 
-def plot(reward, cfg: Config, metrics, path: Path, title: str) -> Path:
-    """Left: the learned reward over the maze's (x, y) plane (walls grey, true goal starred); right: the curves."""
+def reward_peak(reward, cfg: Config) -> torch.Tensor:
+    """The (x, y) where the learned reward is highest over the maze's free area."""
+    xx, yy, r = reward_map(reward, cfg)
+    k = int(torch.nan_to_num(r, nan=-float("inf")).argmax())
+    return torch.stack([xx.reshape(-1)[k], yy.reshape(-1)[k]])
+
+
+def plot(reward, cfg: Config, metrics, summary: dict, path: Path, title: str) -> Path:
+    """The learned reward over the maze (goal, start and argmax marked), the feature gap against its noise floor,
+    and the success rates."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     _, _, r = reward_map(reward, cfg)
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.5))
+    fig, (ax, bx, cx) = plt.subplots(1, 3, figsize=(15, 4.6), gridspec_kw={"width_ratios": [1.1, 1.2, 0.8]})
     im = ax.imshow(r.numpy(), origin="lower", extent=(-2.5, 2.5, -2.5, 2.5), cmap="viridis")
     fig.colorbar(im, ax=ax, fraction=0.04)
-    for text, mark, color in ((cfg.goal, "*", "red"), (cfg.start, "o", "white")):
-        gi, gj = (int(v) for v in text.split(","))
-        ax.plot(gj - 2.0, 2.0 - gi, mark, color=color, markersize=16, markeredgecolor="black",
-                label="true goal" if mark == "*" else "start")
+    goal, start = cell_center(cfg.goal), cell_center(cfg.start)
+    ax.add_patch(matplotlib.patches.Circle(goal.tolist(), 1.0, fill=False, ls="--", color="red", lw=1))
+    ax.plot(*goal.tolist(), "*", color="red", markersize=16, markeredgecolor="black", label="true goal (1 cell: --)")
+    ax.plot(*start.tolist(), "o", color="white", markersize=11, markeredgecolor="black", label="start")
+    peak = summary["reward_peak_xy"]
+    ax.plot(*peak, "X", color="orange", markersize=12, markeredgecolor="black",
+            label=f"reward argmax ({summary['reward_peak_to_goal']:.2f} from goal)")
     ax.set_title("learned reward r(x, y) (walls blank)")
-    ax.legend(loc="lower left", fontsize=8)
-    it = torch.arange(1, metrics.shape[0] + 1)
-    bx.plot(it, metrics["feature_gap"] / metrics["feature_gap"][0], label="feature gap / initial")
-    if "success_rate" in metrics.keys():
-        bx.plot(it, metrics["success_rate"], label="success rate (training batches)")
+    ax.legend(loc="lower left", fontsize=7)
+    it = np.arange(1, metrics.shape[0] + 1)
+    gap = metrics["feature_gap"].numpy()
+    bx.plot(it, gap, color="tab:blue", alpha=0.35, label="feature gap ||mu_E - mu_pi||")
+    k = min(5, len(gap))
+    bx.plot(it[k - 1:], np.convolve(gap, np.ones(k) / k, mode="valid"), color="tab:blue", label=f"mean of {k}")
+    bx.axhline(float(metrics["feature_gap_noise"][0]), color="black", ls="--",
+               label="noise floor (an expert-equal policy)")
+    bx.set_yscale("log")
     bx.set_xlabel("IRL iteration")
+    bx.set_title("feature-expectation gap")
     bx.grid(alpha=0.3)
-    bx.legend()
+    bx.legend(fontsize=8)
+    names = [n for n in ("expert", "bc", "irl", "transfer") if f"{n}_success_rate" in summary]
+    labels = {"expert": "expert", "bc": "BC warm start", "irl": "IRL policy",
+              "transfer": "fresh PPO on\nlearned reward"}
+    vals = [summary[f"{n}_success_rate"] for n in names]
+    colors = {"expert": "grey", "bc": "tab:purple", "irl": "tab:blue", "transfer": "tab:green"}
+    bars = cx.bar([labels[n] for n in names], vals, color=[colors[n] for n in names])
+    for b, v in zip(bars, vals, strict=True):
+        cx.text(b.get_x() + b.get_width() / 2, v + 0.02, f"{v:.0%}", ha="center")
+    if "expert_success_rate" in summary:
+        cx.axhline(0.9 * summary["expert_success_rate"], color="black", ls="--", lw=1, label="90% of expert")
+        cx.legend(fontsize=8, loc="lower right")
+    cx.set_ylim(0, 1.12)
+    cx.set_title(f"success ({cfg.eval_episodes} deterministic episodes)")
     fig.suptitle(title)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+def evaluate(cfg: Config, policy, seed: int) -> dict:
+    """Deterministic success rate and true return over ``--eval-episodes`` episodes of :func:`make_env`."""
+    from rlblocks.imitation import evaluate_policy
+
+    env = make_env(cfg, seed)
+    ev = evaluate_policy(env, policy, episodes=cfg.eval_episodes, max_steps=cfg.max_steps)
+    env.close()
+    return {"success_rate": ev["success"].float().mean().item(), "return": ev["return"].float().mean().item()}
 
 
 def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = None) -> dict:
@@ -200,10 +339,13 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
     if cfg.episodes_per_batch % cfg.workers:
         raise SystemExit(f"--episodes-per-batch {cfg.episodes_per_batch} must be a multiple of --workers "
                          f"{cfg.workers}: each worker collects whole episodes")
+    if cfg.average_last and cfg.keep_best:
+        raise SystemExit("--average-last and --keep-best true each choose the returned reward: pass one of them")
     out = Path(cfg.out_dir)
-    logs = ["maxent-irl-pointmaze"]
+    logs = ["maxent-irl-pointmaze", "transfer"]
     run = RunDir(out, recipe=recipe_name(prog), cfg=cfg,
-                 outputs=[*logs, "maxent_irl_pointmaze.png", *([] if cfg.dataset else ["demos"])])
+                 outputs=[*logs, "maxent_irl_pointmaze.png", "summary.json", "summary.json.tmp",
+                          *([] if cfg.dataset else ["demos"])])
     root, present = find_demos(cfg, out, run.recorded(), replacing=run.overwrite)
     run.open()
     if not present:
@@ -212,27 +354,22 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
     seed_everything(cfg.seed)
 
     from tensordict import TensorDict
-    from torchrl.objectives import ValueEstimators
     from torchrl.record.loggers import CSVLogger
 
-    from rlblocks.imitation import GOAL_ENV_KEY_MAP, evaluate_policy, load_lerobot, pointmaze_expert
-    from rlblocks.imitation.maxent_irl_continuous import maxent_irl_continuous, ppo_update
-    from rlblocks.imitation.maxent_irl_features import LinearReward, RBFFeatures, StateActionFeatures
-    from rlblocks.losses import PPOLoss
+    from rlblocks.imitation import GOAL_ENV_KEY_MAP, load_lerobot, pointmaze_expert
+    from rlblocks.imitation.maxent_irl_continuous import maxent_irl_continuous
+    from rlblocks.imitation.maxent_irl_features import LinearReward
 
     demos = load_lerobot(root, key_map=GOAL_ENV_KEY_MAP)
     n_demos = len(demos.meta.episodes)
-    rbf = RBFFeatures.grid([-1.5, -1.5], [1.5, 1.5], [cfg.rbf_grid] * 2, dims=[0, 1], normalize=True)
-    reward = LinearReward(StateActionFeatures(rbf))
-    env = make_env(cfg, cfg.seed, reward)
-    actor, critic = make_actor_critic(env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1],
-                                      cfg.hidden)
-    with torch.no_grad():
-        actor(env.reset()), critic(env.reset())
-    # Checkpoints after the BC warm start and after the IRL loop (one library call): --resume skips what finished
-    # and redoes the IRL loop from the warm start if it was cut.
-    last_actor = copy.deepcopy(actor)
-    modules = {"actor": actor, "critic": critic, "reward": reward, "last_actor": last_actor}
+    reward = LinearReward(rbf_features(cfg))
+    obs_dim, act_dim = 6, 2
+    actor, critic = make_actor_critic(obs_dim, act_dim, cfg.hidden)
+    fresh_actor, fresh_critic = make_actor_critic(obs_dim, act_dim, cfg.hidden)  # the transfer check's agent
+    # Checkpoints after the BC warm start, the IRL loop and the transfer (one library call each): --resume skips
+    # what finished and redoes a phase that was cut from its start.
+    modules = {"actor": actor, "critic": critic, "reward": reward, "fresh_actor": fresh_actor,
+               "fresh_critic": fresh_critic}
     state = {"phase": None}
     if cfg.resume:
         state = load_checkpoint(run.checkpoint, modules=modules, optimizers={})["extra"]
@@ -240,77 +377,102 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
     bc_success = state.get("bc_success")
 
     def checkpoint(phase: str, **extra) -> None:
+        keep = {k: state[k] for k in ("metrics", "transfer") if k in state}
+        state.update(phase=phase, **extra)
         save_checkpoint(run.checkpoint, modules=modules, optimizers={}, frames=0,
-                        extra={"phase": phase, "bc_success": bc_success, "csv_rows": run.csv_rows(logs), **extra})
+                        extra={**keep, **extra, "phase": phase, "bc_success": bc_success,
+                               "csv_rows": run.csv_rows(logs)})
 
     if cfg.bc_steps and state["phase"] is None:
         from rlblocks.imitation import train_bc
 
         train_bc(actor, demos, steps=cfg.bc_steps, batch_size=256, lr=cfg.bc_lr, progress=False)
         if cfg.eval_episodes:
-            eval_env = make_env(cfg, cfg.seed + 1)
-            ev = evaluate_policy(eval_env, actor, episodes=cfg.eval_episodes, max_steps=cfg.max_steps)
-            bc_success = ev["success"].float().mean().item()
-            eval_env.close()
+            bc_success = evaluate(cfg, actor, cfg.seed + 1)["success_rate"]
             print(f"{prog}: BC warm start ({cfg.bc_steps} steps): success {bc_success:.0%}")
     if state["phase"] is None:
         checkpoint("bc")
-    loss = PPOLoss(actor, critic, entropy_coeff=cfg.entropy_coeff, functional=False)
-    loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=0.95)
-    update = ppo_update(loss, torch.optim.Adam(loss.parameters(), lr=cfg.lr), epochs=cfg.epochs,
-                        minibatch_size=cfg.minibatch_size)
-    if cfg.backend == "direct":  # the learned reward in the env, read at every step
-        make, relabel = (lambda: env), None
-    else:  # the workers' envs hold no copy of the reward being learned: it labels each batch here, as it arrives
-        from rlblocks.collectors.learned_reward import LearnedReward
 
-        make, relabel = (lambda: make_env(cfg, cfg.seed)), LearnedReward(reward, original_key="true_reward")
-    collector = make_collector(make, actor, frames_per_batch=cfg.episodes_per_batch * cfg.max_steps,
-                               total_frames=-1, backend=cfg.backend, workers=cfg.workers, seed=cfg.seed,
-                               postproc=relabel,
-                               reset_at_each_iter=True)  # whole episodes from a reset (see maxent_irl_continuous)
-    logger = CSVLogger(exp_name="maxent-irl-pointmaze", log_dir=str(out))
+    def collector_for(policy, reward_model, seed):
+        """Whole episodes from a reset (see maxent_irl_continuous), ``--episodes-per-batch`` side by side."""
+        copies = cfg.episodes_per_batch // cfg.workers
+        if cfg.backend == "direct":  # the learned reward in the env, read at every step
+            env = make_train_env(cfg, seed, copies, reward_model)
+            make, relabel = (lambda: env), None
+        else:  # the workers' envs hold no copy of the reward being learned: it labels each batch here
+            from rlblocks.collectors.learned_reward import LearnedReward
+
+            make = lambda: make_train_env(cfg, seed, copies)  # noqa: E731
+            relabel = LearnedReward(reward_model, original_key="true_reward")
+        return make_collector(make, policy, frames_per_batch=cfg.episodes_per_batch * cfg.max_steps,
+                              total_frames=-1, backend=cfg.backend, workers=cfg.workers, seed=seed,
+                              postproc=relabel, reset_at_each_iter=True)
+
     table = MetricsCSV(out / logs[0] / "metrics.csv", step="iteration")  # a row per IRL iteration
-    bar = tqdm(total=cfg.iterations, desc=prog, unit="it")
-
-    def log(i, m):
-        for key, value in m.items():
-            logger.log_scalar(key.replace("/", "_"), value, step=i + 1)
-        table.log(i + 1, m)
-        bar.set_postfix(gap=f"{m['feature_gap']:.3f}", success=f"{m.get('success_rate', float('nan')):.2f}")
-        bar.update(1)
-        if i == cfg.iterations - 1:  # the last iterate, evaluated beside the selected one
-            last_actor.load_state_dict(actor.state_dict())
-
     print(f"{prog}: {n_demos} demonstrations ({len(demos)} frames) from {root}")
     start = time.perf_counter()
-    if state["phase"] == "irl":
+    if state["phase"] in ("irl", "transfer"):
         metrics = TensorDict(state["metrics"], batch_size=[cfg.iterations])
     else:
-        metrics = maxent_irl_continuous(collector, reward, demos, update, gamma=cfg.gamma,
+        logger = CSVLogger(exp_name=logs[0], log_dir=str(out))
+        bar = tqdm(total=cfg.iterations, desc=prog, unit="it")
+
+        def log(i, m):
+            for key, value in m.items():
+                logger.log_scalar(key.replace("/", "_"), value, step=i + 1)
+            table.log(i + 1, m)
+            bar.set_postfix(gap=f"{m['feature_gap']:.2f}", success=f"{m.get('success_rate', float('nan')):.2f}")
+            bar.update(1)
+
+        collector = collector_for(actor, reward, cfg.seed)
+        # In this continuing task the env's reward (kept as true_reward) is 1 exactly where the env's success test
+        # holds, so its value at an episode's last step is that episode's success.
+        metrics = maxent_irl_continuous(collector, reward, demos, make_ppo(cfg, actor, critic), gamma=cfg.irl_gamma,
                                         iterations=cfg.iterations, policy_steps=cfg.policy_steps, lr=cfg.reward_lr,
                                         reward_rule=cfg.reward_rule, weight_decay=cfg.reward_l2,
-                                        max_norm=cfg.reward_max_norm or None,
+                                        max_norm=cfg.reward_max_norm or None, replay=cfg.replay,
+                                        importance_weights=cfg.importance_weights, average_last=cfg.average_last,
                                         keep_best=actor if cfg.keep_best else None,
-                                        true_reward_key=("next", "true_reward"), callback=log)
+                                        true_reward_key=("next", "true_reward"),
+                                        success_key=("next", "true_reward"), callback=log)
+        bar.close()
+        collector.shutdown()
         checkpoint("irl", metrics=metrics.to_dict())
+    irl_seconds = time.perf_counter() - start
+    # The transfer check: a fresh PPO agent on the learned reward alone (frozen), the env's reward never read.
+    transfer = state.get("transfer")
+    if cfg.transfer_batches and state["phase"] != "transfer":
+        reward.requires_grad_(False)
+        collector = collector_for(fresh_actor, reward, cfg.seed + 2)
+        update, rows = make_ppo(cfg, fresh_actor, fresh_critic), MetricsCSV(out / logs[1] / "metrics.csv",
+                                                                            step="batch")
+        for b, batch in enumerate(tqdm(collector, total=cfg.transfer_batches, desc=f"{prog} transfer")):
+            learned = batch["next", "reward"].sum(-2).mean().item()
+            success = (batch["next", "true_reward"][..., -1, 0] > 0).float().mean().item()
+            rows.log(b + 1, {"learned_return": learned, "train_success_rate": success, **update(batch)})
+            collector.update_policy_weights_()
+            if b + 1 == cfg.transfer_batches:
+                break
+        collector.shutdown()
+        transfer = {"batches": cfg.transfer_batches}
+        checkpoint("transfer", transfer=transfer)
     seconds = time.perf_counter() - start
-    bar.close()
-    collector.shutdown()
     gap = metrics["feature_gap"]
-    with torch.no_grad():  # the learned reward at the centres of the goal and start cells
-        cells = [[int(v) for v in c.split(",")] for c in (cfg.goal, cfg.start)]
-        xy = torch.tensor([[j - 2.0, 2.0 - i] for i, j in cells])
-        r_goal, r_start = reward(torch.cat([xy, torch.zeros(2, 4)], -1)).tolist()
-    xx, yy, r = reward_map(reward, cfg)  # where the learned reward peaks, against the goal cell's centre
-    k = int(torch.nan_to_num(r, nan=-float("inf")).argmax())
-    peak = torch.stack([xx.reshape(-1)[k], yy.reshape(-1)[k]])
-    summary = {"demos": n_demos, "seconds": seconds, "iterations": cfg.iterations,
-               "frames": cfg.iterations * cfg.policy_steps * cfg.episodes_per_batch * cfg.max_steps,
-               "feature_gap_first": float(gap[0]), "feature_gap_last": float(gap[-3:].mean()),
-               "train_success_last": float(metrics["success_rate"][-3:].mean()), "reward_goal": r_goal,
+    goal_xy, start_xy = cell_center(cfg.goal), cell_center(cfg.start)
+    with torch.no_grad():  # the learned reward at the centres of the goal and start cells (at rest)
+        at = torch.cat([torch.stack([goal_xy, start_xy]), torch.zeros(2, 2), goal_xy.expand(2, 2)], -1)
+        r_goal, r_start = reward(at).tolist()
+    peak = reward_peak(reward, cfg)
+    k = min(5, cfg.iterations)
+    frames_irl = cfg.iterations * cfg.policy_steps * cfg.episodes_per_batch * cfg.max_steps
+    summary = {"seed": cfg.seed, "demos": n_demos, "seconds": seconds, "irl_seconds": irl_seconds,
+               "iterations": cfg.iterations, "frames": frames_irl,
+               "transfer_frames": cfg.transfer_batches * cfg.episodes_per_batch * cfg.max_steps,
+               "feature_gap_first": float(gap[0]), "feature_gap_last": float(gap[-k:].mean()),
+               "feature_gap_noise": float(metrics["feature_gap_noise"][0]),
+               "train_success_last": float(metrics["success_rate"][-k:].mean()), "reward_goal": r_goal,
                "reward_start": r_start, "reward_peak_xy": peak.tolist(),
-               "reward_peak_to_goal": float((peak - xy[0]).norm()),
+               "reward_peak_to_goal": float((peak - goal_xy).norm()),
                "expert_learned_return": float(metrics["expert_learned_return"][-1]),
                "policy_learned_return": float(metrics["policy_learned_return"][-1])}
     if bc_success is not None:
@@ -320,22 +482,26 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
         summary["feature_gap_best"] = float(gap[metrics["is_best"].bool()].squeeze())
     if cfg.eval_episodes:
         eval_env = make_env(cfg, cfg.seed + 1)
-        runs = (("irl", actor), ("irl_last", last_actor), ("expert", pointmaze_expert(eval_env)))
-        for name, policy in runs[:1] + runs[1 + (not cfg.keep_best):]:
-            ev = evaluate_policy(eval_env, policy, episodes=cfg.eval_episodes, max_steps=cfg.max_steps)
-            summary[f"{name}_success_rate"] = ev["success"].float().mean().item()
-            summary[f"{name}_return"] = ev["return"].float().mean().item()
-            logger.log_scalar(f"eval_{name}_success_rate", summary[f"{name}_success_rate"], step=cfg.iterations)
-            logger.log_scalar(f"eval_{name}_return", summary[f"{name}_return"], step=cfg.iterations)
+        runs = [("irl", actor), ("expert", pointmaze_expert(eval_env))]
         eval_env.close()
-    title = (f"MaxEnt IRL on {ENV_ID} ({n_demos} demos): gap {summary['feature_gap_first']:.2f} -> "
-             f"{summary['feature_gap_last']:.2f}"
-             + (f"; success IRL {summary['irl_success_rate']:.0%} vs expert {summary['expert_success_rate']:.0%}"
-                if cfg.eval_episodes else ""))
-    summary["png"] = str(plot(reward, cfg, metrics, out / "maxent_irl_pointmaze.png", title))
-    env.close()
-    print(f"{prog}: {summary['frames']} frames, {cfg.iterations} iterations in {seconds:.1f} s; {title}")
-    print(f"{prog}: metrics {table.path}, plot {summary['png']}, checkpoint {run.checkpoint}")
+        if cfg.transfer_batches:
+            runs.insert(1, ("transfer", fresh_actor))
+        for name, policy in runs:
+            ev = evaluate(cfg, policy, cfg.seed + 1)
+            summary[f"{name}_success_rate"], summary[f"{name}_return"] = ev["success_rate"], ev["return"]
+        if "transfer_success_rate" in summary:
+            summary["transfer_vs_expert"] = summary["transfer_success_rate"] / max(summary["expert_success_rate"],
+                                                                                   1e-9)
+    title = (f"MaxEnt IRL from scratch on {ENV_ID} ({n_demos} LeRobot demos, seed {cfg.seed})\nreward peak "
+             f"{summary['reward_peak_to_goal']:.2f} from goal; gap {summary['feature_gap_first']:.1f} -> "
+             f"{summary['feature_gap_last']:.1f} (noise {summary['feature_gap_noise']:.1f})"
+             + (f"; success fresh PPO on learned reward {summary['transfer_success_rate']:.0%} vs expert "
+                f"{summary['expert_success_rate']:.0%}" if "transfer_success_rate" in summary else ""))
+    summary["png"] = str(plot(reward, cfg, metrics, summary, out / "maxent_irl_pointmaze.png", title))
+    write_json(out / "summary.json", summary)
+    print(f"{prog}: {frames_irl} IRL frames, {cfg.iterations} iterations in {irl_seconds:.1f} s; "
+          + title.replace("\n", ": "))
+    print(f"{prog}: metrics {table.path}, plot {summary['png']}, summary {out / 'summary.json'}")
     return summary
 
 

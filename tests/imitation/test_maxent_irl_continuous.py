@@ -10,18 +10,20 @@ from tensordict.nn import TensorDictModule
 
 from rlblocks.imitation.lerobot import load_lerobot
 from rlblocks.imitation.maxent_irl_continuous import (
+    as_episode_rows,
     discounted_returns,
     feature_expectations,
     maxent_irl_continuous,
-    ppo_update,
 )
 from rlblocks.imitation.maxent_irl_features import (
+    ConcatFeatures,
     LinearReward,
     QuadraticFeatures,
     RBFFeatures,
     StateActionFeatures,
     discounted_episode_sums,
     episode_index,
+    feature_gap_noise_floor,
     maxent_irl_loss,
     projected_ascent_step,
 )
@@ -128,7 +130,7 @@ def test_rbf_features_plain_and_normalised():
         RBFFeatures(torch.zeros(3, 2), 1.0, dims=[0])
 
 
-def _lq_setup(seed: int, rows: int = 16, horizon: int = 20):
+def _lq_setup(seed: int, rows: int = 16, horizon: int = 20, minibatch_size: int | None = None):
     from tensordict.nn import AddStateIndependentNormalScale
     from torchrl.envs import StepCounter, TransformedEnv
     from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, ValueOperator
@@ -136,7 +138,7 @@ def _lq_setup(seed: int, rows: int = 16, horizon: int = 20):
 
     from rlblocks.collectors.learned_reward import LearnedReward
     from rlblocks.envs.control import LinearQuadraticEnv
-    from rlblocks.losses import PPOLoss
+    from rlblocks.losses import OnPolicyUpdate, PPOLoss
 
     def lq(s):  # x' = x + 0.2 u, starts x0 ~ N(-1, 0.5^2)
         one = torch.ones(rows, 1, 1)
@@ -156,7 +158,8 @@ def _lq_setup(seed: int, rows: int = 16, horizon: int = 20):
                            in_keys=["observation"])
     loss = PPOLoss(actor, critic, entropy_coeff=0.0, functional=False)
     loss.make_value_estimator(ValueEstimators.GAE, gamma=0.9, lmbda=0.95)
-    update = ppo_update(loss, torch.optim.Adam(loss.parameters(), lr=3e-3), epochs=4, minibatch_size=64)
+    update = OnPolicyUpdate(loss, torch.optim.Adam(loss.parameters(), lr=3e-3), epochs=4,
+                            minibatch_size=minibatch_size or min(64, rows * horizon))  # at most a batch
     return env, actor, reward, demos, update
 
 
@@ -263,3 +266,86 @@ def test_keep_best_restores_the_policy_and_reward_of_the_min_gap_iterate():
         torch.testing.assert_close(v, policy_state[k])
     torch.testing.assert_close(reward.theta.detach(), theta)
     assert not torch.equal(reward.theta.detach(), states[-1][1])  # not left at the last iterate
+
+
+def test_rbf_features_of_the_displacement_and_concatenated_maps():
+    obs = torch.tensor([[0.5, 0.0, 0.3, 0.0], [2.0, 1.0, 2.0, 1.0]])  # (x, y, goal_x, goal_y)
+    rel = RBFFeatures(torch.tensor([[0.0, 0.0], [0.2, 0.0]]), 0.1, dims=[0, 1], relative_to=[2, 3])
+    d = torch.tensor([[0.2, 0.0], [0.0, 0.0]])  # position - goal of each row
+    expected = torch.exp(-((d.unsqueeze(1) - rel.centers) ** 2).sum(-1) / (2 * 0.1**2))
+    torch.testing.assert_close(rel(obs), expected)
+    plain = RBFFeatures.grid([0.0, 0.0], [1.0, 1.0], [2, 2])
+    both = ConcatFeatures(plain, rel)
+    assert both.num_features == 6
+    torch.testing.assert_close(both(obs), torch.cat([plain(obs), rel(obs)], -1))
+    with pytest.raises(ValueError, match="relative_to"):
+        RBFFeatures(torch.zeros(2, 2), 1.0, relative_to=[2])
+    with pytest.raises(ValueError, match="num_features"):
+        ConcatFeatures(torch.nn.Identity())
+
+
+def test_noise_floor_is_the_expected_gap_between_two_sample_means():
+    g = torch.Generator().manual_seed(0)
+    scale = torch.tensor([1.0, 2.0, 0.5])
+    draws = torch.randn(200_000, 3, generator=g) * scale
+    floor = feature_gap_noise_floor(draws, 4)  # about sqrt((1 + 4 + 0.25) (1/200000 + 1/4))
+    assert floor == pytest.approx(((1 + 4 + 0.25) * (1 / 200_000 + 1 / 4)) ** 0.5, rel=1e-2)
+    # Monte Carlo: the RMS gap between means of N = 6 and M = 4 independent episodes of one distribution
+    demos = torch.randn(6, 3, generator=g) * scale
+    trials = torch.randn(20_000, 10, 3, generator=g) * scale
+    rms = ((trials[:, :6].mean(1) - trials[:, 6:].mean(1)).norm(dim=-1) ** 2).mean().sqrt()
+    assert float(rms) == pytest.approx(((1 + 4 + 0.25) * (1 / 6 + 1 / 4)) ** 0.5, rel=3e-2)
+    assert feature_gap_noise_floor(demos, 4) == pytest.approx(float((demos.var(0).sum() * (1 / 6 + 1 / 4)).sqrt()))
+    with pytest.raises(ValueError, match="N >= 2"):
+        feature_gap_noise_floor(demos[:1], 4)
+
+
+def test_rows_of_a_multi_worker_batch_are_merged():
+    data = TensorDict({"observation": torch.arange(24.0).reshape(2, 3, 4, 1),
+                       ("next", "done"): torch.zeros(2, 3, 4, 1, dtype=torch.bool)}, batch_size=[2, 3, 4])
+    rows, done = as_episode_rows(data)
+    assert rows.shape == (6, 4) and done.shape == (6, 4)
+    torch.testing.assert_close(rows["observation"][4], torch.arange(16.0, 20.0).unsqueeze(-1))  # worker 1, env 1
+
+
+def _recorded_run(**kwargs):
+    """A short run whose policy update records every batch it receives, and the reward after each iteration."""
+    from torchrl.collectors import Collector
+
+    torch.manual_seed(6)
+    env, actor, reward, demos, update = _lq_setup(8, rows=4, horizon=10)
+    collector = Collector(env, actor, frames_per_batch=4 * 10, total_frames=-1, reset_at_each_iter=True)
+    batches, thetas = [], []
+
+    def recording_update(batch):
+        batches.append(batch.clone())
+        return update(batch)
+
+    m = maxent_irl_continuous(collector, reward, demos, recording_update, gamma=0.9, reward_rule="gradient", lr=0.2,
+                              callback=lambda i, m: thetas.append(reward.theta.detach().clone()), **kwargs)
+    collector.shutdown()
+    return m, reward, demos, batches, thetas
+
+
+def test_replay_steps_on_the_episodes_of_the_last_batches():
+    m, reward, demos, batches, thetas = _recorded_run(iterations=3, replay=2)
+    feats = reward.features
+    mu_e = feature_expectations(demos, feats, gamma=0.9)
+    mus = [feature_expectations(b.select("observation", "action", ("next", "done")), feats, gamma=0.9)
+           for b in batches]
+    torch.testing.assert_close(thetas[0], 0.2 * (mu_e - mus[0]))  # one batch so far
+    # then the mean over the episodes of the last two batches (4 episodes each: the mean of their means)
+    torch.testing.assert_close(thetas[1] - thetas[0], 0.2 * (mu_e - (mus[0] + mus[1]) / 2))
+    torch.testing.assert_close(thetas[2] - thetas[1], 0.2 * (mu_e - (mus[1] + mus[2]) / 2))
+    # the reported gap reads the newest batch alone
+    torch.testing.assert_close(m["feature_gap"][2], (mu_e - mus[2]).norm().to(m["feature_gap"].dtype))
+    with pytest.raises(ValueError, match="replay must be >= 1"):
+        _recorded_run(iterations=1, replay=0)
+
+
+def test_average_last_returns_the_mean_of_the_last_iterates():
+    m, reward, _, _, thetas = _recorded_run(iterations=4, average_last=3)
+    torch.testing.assert_close(reward.theta.detach(), torch.stack(thetas[1:]).mean(0))
+    assert not torch.allclose(reward.theta.detach(), thetas[-1])
+    with pytest.raises(ValueError, match="pass one of them"):
+        _recorded_run(iterations=1, average_last=2, keep_best=torch.nn.Linear(1, 1))

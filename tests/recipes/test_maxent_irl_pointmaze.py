@@ -1,5 +1,6 @@
 """maxent-irl-pointmaze at a tiny budget: records LeRobot demos, runs the IRL loop, evaluates, writes CSV + PNG."""
 
+import json
 import math
 from pathlib import Path
 
@@ -14,31 +15,65 @@ from rlblocks.recipes import maxent_irl_pointmaze
 def test_maxent_irl_pointmaze_tiny(tmp_path):
     summary = maxent_irl_pointmaze.main([
         "--start", "3,2", "--goal", "3,3", "--max-steps", "40", "--record-episodes", "2", "--iterations", "3",
-        "--policy-steps", "1", "--episodes-per-batch", "1", "--epochs", "1", "--minibatch-size", "40",
-        "--hidden", "16", "--eval-episodes", "1", "--bc-steps", "20", "--out-dir", str(tmp_path),
+        "--policy-steps", "1", "--episodes-per-batch", "2", "--epochs", "1", "--minibatch-size", "40",
+        "--hidden", "16", "--eval-episodes", "1", "--bc-steps", "20", "--keep-best", "true",
+        "--transfer-batches", "2", "--out-dir", str(tmp_path),
     ])
     demos = load_lerobot(tmp_path / "demos", key_map=KEY_MAP)[:]  # recorded (no --dataset), in LeRobot v3.0
     assert demos.shape == (80,) and demos["episode"].unique().tolist() == [0, 1]
     goal = demos["observation"][:, 4:6]  # the goal cell (3, 3) is centred at (1, -1); the env jitters it by 0.25
     assert demos["observation"].shape == (80, 6) and (goal - torch.tensor([1.0, -1.0])).abs().max() <= 0.25
-    assert summary["demos"] == 2 and summary["frames"] == 3 * 40
+    assert summary["demos"] == 2 and summary["frames"] == 3 * 2 * 40 and summary["transfer_frames"] == 2 * 2 * 40
     assert summary["expert_success_rate"] == 1.0 and summary["expert_return"] > 0  # the goal is one cell away
     assert 0.0 <= summary["irl_success_rate"] <= 1.0 and math.isfinite(summary["irl_return"])
-    assert 0.0 <= summary["bc_success_rate"] <= 1.0 and 0.0 <= summary["irl_last_success_rate"] <= 1.0
+    assert 0.0 <= summary["bc_success_rate"] <= 1.0 and 0.0 <= summary["transfer_success_rate"] <= 1.0
+    assert summary["transfer_vs_expert"] == summary["transfer_success_rate"]  # the expert's rate is 1
     assert math.isfinite(summary["feature_gap_first"]) and summary["feature_gap_first"] > 0
     rows = (tmp_path / "maxent-irl-pointmaze" / "scalars" / "feature_gap.csv").read_text().split()
     gaps = [float(row.split(",")[1]) for row in rows]
     assert len(gaps) == 3
-    # --keep-best (default): the returned iterate is the one of the smallest logged feature gap
+    # --keep-best: the returned iterate is the one of the smallest logged feature gap
     best = min(range(3), key=gaps.__getitem__)
     assert summary["best_iteration"] == best + 1 and summary["feature_gap_best"] == pytest.approx(gaps[best])
     if best == 0:  # the reward before the first step: theta = 0
         assert summary["reward_goal"] == summary["reward_start"] == 0.0
     else:  # the expert spends its time at the goal, the policy less so: the first steps raise r there
         assert summary["reward_goal"] > summary["reward_start"]
+    # the noise floor: sqrt(tr Cov (1/N + 1/M)) of the 2 demos' discounted RBF sums, M = 2 policy episodes
+    from rlblocks.imitation.maxent_irl_features import discounted_episode_sums
+
+    phi = maxent_irl_pointmaze.rbf_features(maxent_irl_pointmaze.Config())(demos["observation"]).reshape(2, 40, -1)
+    sums = discounted_episode_sums(phi, torch.zeros(2, 40, dtype=torch.bool), 1.0)  # --irl-gamma 1
+    assert summary["feature_gap_noise"] == pytest.approx(float((sums.var(0).sum() * (1 / 2 + 1 / 2)).sqrt()),
+                                                         rel=1e-5)
+    # the transfer agent trained on the learned reward alone: 2 logged batches
+    transfer = (tmp_path / "transfer" / "metrics.csv").read_text().splitlines()
+    assert transfer[0].startswith("batch,") and len(transfer) == 3
+    assert json.loads((tmp_path / "summary.json").read_text())["reward_peak_to_goal"] == summary["reward_peak_to_goal"]
     assert Path(summary["png"]).stat().st_size > 20_000
     with pytest.raises(SystemExit, match="not a free cell"):
         maxent_irl_pointmaze.main(["--start", "2,2", "--out-dir", str(tmp_path / "bad")])
+    with pytest.raises(SystemExit, match="pass one of them"):
+        maxent_irl_pointmaze.main(["--average-last", "3", "--keep-best", "true", "--out-dir", str(tmp_path / "bad")])
+    assert not (tmp_path / "bad").exists()
+
+
+def test_the_vector_env_is_the_goal_env():
+    """The training env (episodes side by side in one VectorGymEnv) observes and moves as make_env's goal env."""
+    cfg = maxent_irl_pointmaze.Config(start="1,1", goal="3,3", max_steps=30)
+    goal_env = maxent_irl_pointmaze.make_env(cfg, 5)
+    vec = maxent_irl_pointmaze.make_train_env(cfg, 5, 2)  # copy 0 seeded 5, as the goal env
+    a = goal_env.reset()
+    b = vec.reset()
+    torch.testing.assert_close(b["observation"][0], a["observation"])
+    actions = torch.rand(30, 2) * 2 - 1
+    for t in range(30):
+        a = goal_env.step(a.set("action", actions[t]))["next"]
+        b = vec.step(b.set("action", actions[t].expand(2, 2)))["next"]
+        torch.testing.assert_close(b["observation"][0], a["observation"])
+        assert bool(b["reward"][0, 0] > 0) == bool(a["success"])  # the continuing task pays 1 exactly at success
+    assert not torch.equal(b["observation"][0], b["observation"][1])  # copy 1: another seed, another start jitter
+    assert vec.batch_size == (2,) and b["observation"].dtype == torch.float32
 
 
 TINY = ["--start", "3,2", "--goal", "3,3", "--max-steps", "40", "--record-episodes", "2", "--iterations", "2",
@@ -95,3 +130,25 @@ def test_labelling_each_batch_equals_the_reward_in_the_env():
     assert torch.equal(in_env["next", "true_reward"], labelled["next", "true_reward"])
     # the same values up to float rounding (one call over the batch instead of one per step)
     torch.testing.assert_close(in_env["next", "reward"], labelled["next", "reward"], rtol=1e-6, atol=1e-6)
+
+
+def test_goal_rbf_adds_one_feature_of_the_offset_from_the_goal():
+    plain = maxent_irl_pointmaze.rbf_features(maxent_irl_pointmaze.Config())
+    cfg = maxent_irl_pointmaze.Config(goal_rbf=0.3)
+    both = maxent_irl_pointmaze.rbf_features(cfg)
+    assert plain.num_features == 49 and both.num_features == 50
+    obs = torch.tensor([[0.9, -0.8, 0.5, 0.0, 1.1, -1.2], [-1.0, 1.0, 0.0, 0.0, 1.0, -1.0]])
+    phi = both(obs)
+    torch.testing.assert_close(phi[:, :49], plain(obs))  # the maze's RBFs read the position alone
+    offset = obs[:, :2] - obs[:, 4:6]
+    torch.testing.assert_close(phi[:, 49], torch.exp(-(offset**2).sum(-1) / (2 * 0.3**2)))
+    # the reward map puts the goal at its cell's centre: there the offset feature is 1
+    from rlblocks.imitation.maxent_irl_features import LinearReward
+
+    reward = LinearReward(both)
+    with torch.no_grad():
+        reward.theta[49] = 1.0
+    xx, yy, r = maxent_irl_pointmaze.reward_map(reward, cfg, n=101)
+    peak = maxent_irl_pointmaze.reward_peak(reward, cfg)
+    torch.testing.assert_close(peak, maxent_irl_pointmaze.cell_center(cfg.goal))
+    assert torch.isnan(r).any() and float(torch.nan_to_num(r, nan=0.0).max()) == pytest.approx(1.0)
