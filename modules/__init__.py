@@ -12,6 +12,7 @@ from .bandits import (
 )
 from .bonuses import CountBonus, HashCountBonus, RNDBonus
 from .controllers import LinearFeedbackPolicy, MPCPolicy
+from .conv_encoder import ConvEncoder, ImageStateMLP, SpatialSoftmax
 from .gaussian_sampler import GaussianSampler, collection_policy
 from .tabular_policy import TabularPolicy
 
@@ -20,6 +21,9 @@ __all__ = [
     "HashCountBonus",
     "RNDBonus",
     "BanditAgent",
+    "ConvEncoder",
+    "ImageStateMLP",
+    "SpatialSoftmax",
     "EpsilonGreedy",
     "GaussianSampler",
     "LinUCB",

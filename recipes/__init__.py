@@ -21,6 +21,11 @@ RECIPES: dict[str, tuple[str, str]] = {
         "rlblocks.recipes.bc_fetchreach",
         "Behavioural cloning from LeRobot demonstrations, then the success rate on FetchReach-v4.",
     ),
+    "bc-pixels": (
+        "rlblocks.recipes.bc_pixels",
+        "BC from pixels through a LeRobot h264 video dataset on PointMaze: the state lacks the goal, only the image "
+        "shows it; success of expert / pixel BC / no-image BC (PNG).",
+    ),
     "dagger-fetchreach": (
         "rlblocks.recipes.dagger_fetchreach",
         "Success vs expert labels on FetchReach-v4: BC on growing demo sets against DAgger rounds (PNG).",
