@@ -118,7 +118,8 @@ def main(argv=None, prog: str = "maxent-irl-gridworld", defaults: dict | None = 
            outputs=["maxent-irl-gridworld", "maxent_irl_rewards.png"]).open()
     seed_everything(cfg.seed)
     from rlblocks.envs import gridworld
-    from rlblocks.imitation import empirical_visitation, maxent_irl
+    from rlblocks.imitation import maxent_irl
+    from rlblocks.imitation.maxent_irl import empirical_visitation
     from rlblocks.planning import occupancy, policy_evaluation
     from rlblocks.planning.soft import soft_value_iteration
 
