@@ -18,7 +18,10 @@
 Timing: each round runs every solver once, in rotating order, so that the load of other processes hits all alike;
 the table gives medians over rounds (after a warm-up) of wall time and of process CPU time. Under load the CPU
 ratios are the steadier ones; with --threads 1 both count one core. Re-run on a quiet machine for final figures.
-Usage: ``python bench/control.py [--quick] [--batch 1024] [--threads 1] [--update-results bench/RESULTS.md]``.
+``--device cuda`` runs rlblocks' solvers on the GPU (the systems and pendulum states are moved there; the peers stay
+on the CPU, as they only run there); it stops with an error when no CUDA device is present.
+Usage: ``python bench/control.py [--quick] [--batch 1024] [--threads 1] [--device cpu|cuda] [--problems lqr pendulum]
+[--update-results bench/RESULTS.md]``.
 """
 
 from __future__ import annotations
@@ -81,9 +84,22 @@ def med(ts: list, i: int) -> float:
     return statistics.median(t[i] for t in ts)
 
 
+def synced(fn, device: torch.device):
+    """``fn`` followed by a device synchronisation, so that the wall time covers the queued GPU work."""
+    if device.type != "cuda":
+        return fn
+
+    def run():
+        out = fn()
+        torch.cuda.synchronize(device)
+        return out
+    return run
+
+
 def bench_lqr(args, control) -> list[list]:
     A, B, C, D = random_systems(args.batch, args.n, args.m, args.seed)
     An, Bn, Cn, Dn = (t.numpy() for t in (A, B, C, D))
+    Ad, Bd, Cd, Dd = (t.to(args.device) for t in (A, B, C, D))
 
     def scipy_loop():
         Ks = []
@@ -92,17 +108,19 @@ def bench_lqr(args, control) -> list[list]:
             Ks.append(np.linalg.solve(d + b.T @ P @ b, b.T @ P @ a))
         return np.stack(Ks)
 
-    fns = {"rlblocks lqr (batched)": lambda: lqr(A, B, C, D), "scipy solve_discrete_are loop": scipy_loop}
+    fns = {"rlblocks lqr (batched)": synced(lambda: lqr(Ad, Bd, Cd, Dd), args.device),
+           "scipy solve_discrete_are loop": scipy_loop}
     if control is not None:
         backend = "slycot" if _has("slycot") else "scipy"
         fns[f"python-control dlqr loop ({backend})"] = lambda: np.stack(
             [control.dlqr(a, b, c, d)[0] for a, b, c, d in zip(An, Bn, Cn, Dn, strict=True)])
     out, times = rounds(fns, args.repeats)
-    sol = out.pop("rlblocks lqr (batched)")
+    sol = out.pop("rlblocks lqr (batched)").cpu()
     K_ref = out["scipy solve_discrete_are loop"]
     rho = torch.linalg.eigvals(A - B @ sol["K"]).abs().amax().item()
     ours_w, ours_c = med(times["rlblocks lqr (batched)"], 0), med(times["rlblocks lqr (batched)"], 1)
-    rows = [[f"LQR {args.batch} x (n={args.n}, m={args.m})", "rlblocks lqr (batched)", ours_w, ours_c, "", "",
+    rows = [[f"LQR {args.batch} x (n={args.n}, m={args.m})", f"rlblocks lqr (batched, {args.device})", ours_w, ours_c,
+             "", "",
              f"{(sol['K'].numpy() - K_ref).__abs__().max():.1e}",
              f"{sol['iterations'].max().item()} doubling steps, DARE residual {sol['residual'].max().item():.0e}, "
              f"closed-loop rho {rho:.3f}"]]
@@ -130,6 +148,31 @@ def _import_python_control():
         sys.path[:] = saved
 
 
+def parse_device(ap: argparse.ArgumentParser, name: str) -> torch.device:
+    """``--device`` as a torch.device; exits with an error that names the fix for an unknown name, or for CUDA on a
+    machine without a CUDA device."""
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        ap.error(f"--device {name!r} is not a torch device; use cpu or cuda (cuda:0, ...)")
+    if device.type not in ("cpu", "cuda"):
+        ap.error(f"--device {name!r}: this benchmark runs on cpu or cuda only")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        ap.error(f"--device {name}: no CUDA device here (torch.cuda.is_available() is False); run with --device cpu")
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        ap.error(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here; pick a smaller index")
+    return device
+
+
+def _version(dist: str) -> str:
+    """The installed version of a distribution (this script's own directory holds a control.py, so an import test
+    cannot tell whether python-control is installed)."""
+    try:
+        return md.version(dist)
+    except md.PackageNotFoundError:
+        return "(not installed)"
+
+
 def _has(module: str) -> bool:
     try:
         return __import__(module) is not None
@@ -152,15 +195,15 @@ def stage_cost(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 def run_ours(args, iters: int, steps: int | None = None):
     model = functools.partial(pendulum_dynamics, max_speed=math.inf)  # PendulumDx has no speed clip
     th, thdot = example_starts(args.pend_batch)
-    x = torch.stack([th, thdot], -1).double()
+    x = torch.stack([th, thdot], -1).double().to(args.device)
     policy = MPCPolicy(model, stage_cost, horizon=args.horizon, action_dim=1, u_min=-2.0, u_max=2.0, iters=iters,
                        first_iters=50, vectorized=True)
-    total = torch.zeros(args.pend_batch, dtype=x.dtype)
+    total = torch.zeros(args.pend_batch, dtype=x.dtype, device=x.device)
     for _ in range(args.steps if steps is None else steps):
-        u = policy(TensorDict({"observation": x}, batch_size=[args.pend_batch]))["action"]
+        u = policy(TensorDict({"observation": x}, batch_size=[args.pend_batch], device=x.device))["action"]
         total += stage_cost(x, u)
         x = model(x, u)
-    return x[:, 0], x[:, 1], total
+    return x[:, 0].cpu(), x[:, 1].cpu(), total.cpu()
 
 
 def run_mpc_pytorch(args, steps: int | None = None):
@@ -192,8 +235,8 @@ def run_mpc_pytorch(args, steps: int | None = None):
 
 
 def bench_pendulum(args) -> tuple[list[list], str]:
-    fns = {"rlblocks MPCPolicy (defaults: 50 then 5 iters/step)": lambda: run_ours(args, 5),
-           "rlblocks MPCPolicy (up to 50 iters/step)": lambda: run_ours(args, 50)}
+    fns = {f"rlblocks MPCPolicy ({args.device}, defaults: 50 then 5 iters/step)": lambda: run_ours(args, 5),
+           f"rlblocks MPCPolicy ({args.device}, up to 50 iters/step)": lambda: run_ours(args, 50)}
     warm = {k: (lambda it=it: run_ours(args, it, steps=2)) for k, it in zip(fns, (5, 50), strict=True)}
     note, peer = "", "mpc.pytorch (the example)"
     if args.peer_mpc:
@@ -237,12 +280,18 @@ def table(header: list[str], rows: list[list]) -> str:
 
 
 def environment(args) -> str:
-    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")),
-               platform.processor()) if os.path.exists("/proc/cpuinfo") else platform.processor()
-    vers = [f"{pkg} {md.version(pkg) if _has(pkg) else '(not installed)'}"
-            for pkg in ("torch", "numpy", "scipy", "control", "slycot", "mpc")]
-    up = float(open("/proc/uptime").read().split()[0]) / 3600 if os.path.exists("/proc/uptime") else float("nan")
-    return (f"CPU: {cpu}, {os.cpu_count()} logical cores; torch threads {torch.get_num_threads()} (numpy BLAS "
+    cpu = platform.processor()
+    if os.path.exists("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
+    vers = [f"{pkg} {_version(pkg)}" for pkg in ("torch", "numpy", "scipy", "control", "slycot", "mpc")]
+    up = float("nan")
+    if os.path.exists("/proc/uptime"):
+        with open("/proc/uptime") as f:
+            up = float(f.read().split()[0]) / 3600
+    gpu = (f"; rlblocks on {torch.cuda.get_device_name(args.device)} (the peers on the CPU)"
+           if args.device.type == "cuda" else "; everything on the CPU")
+    return (f"CPU: {cpu}, {os.cpu_count()} logical cores{gpu}; torch threads {torch.get_num_threads()} (numpy BLAS "
             f"{args.threads if threadpool_limits else 'default'}); Python {platform.python_version()}; "
             f"{', '.join(vers)}. Uptime {up:.1f} h; load average (1 min) before / after: {{load}}. Medians of "
             f"{args.repeats} (LQR) and {args.mpc_repeats} (pendulum) interleaved rounds after a warm-up.")
@@ -261,10 +310,13 @@ def main(argv=None) -> str:
     ap.add_argument("--no-peer-mpc", dest="peer_mpc", action="store_false", help="skip mpc.pytorch")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (and numpy BLAS, through threadpoolctl)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu", help="where rlblocks runs: cpu or cuda[:index] (peers stay on the CPU)")
+    ap.add_argument("--problems", nargs="+", choices=("lqr", "pendulum"), default=["lqr", "pendulum"])
     ap.add_argument("--quick", action="store_true", help="smoke run: 128 systems, 10 pendulum steps, 1 round")
     ap.add_argument("--out", help="write the markdown report to this file")
     ap.add_argument("--update-results", help=f"replace the '{HEADING}' block of this markdown file")
     args = ap.parse_args(argv)
+    args.device = parse_device(ap, args.device)
     if args.quick:
         args.batch, args.repeats, args.mpc_repeats, args.steps = min(args.batch, 128), 2, 1, 10
     control = _import_python_control()
@@ -273,8 +325,8 @@ def main(argv=None) -> str:
     torch.set_num_threads(args.threads)
     limit = threadpool_limits(args.threads) if threadpool_limits else None
     load0 = os.getloadavg()[0]
-    lqr_rows = bench_lqr(args, control)
-    pend_rows, note = bench_pendulum(args)
+    lqr_rows = bench_lqr(args, control) if "lqr" in args.problems else None
+    pend_rows, note = bench_pendulum(args) if "pendulum" in args.problems else (None, "")
     if limit is not None:
         limit.restore_original_limits()
     env = environment(args).replace("{load}", f"{load0:.2f} / {os.getloadavg()[0]:.2f}")
@@ -283,10 +335,10 @@ def main(argv=None) -> str:
     pend_h = [*cols, "ours / peer wall", "ours / peer CPU", "upright", "final state, closed-loop cost"]
     report = "\n\n".join(x for x in [
         env,
-        "LQR, infinite horizon (target: peer / ours >= 20 for scipy, max abs K error <= 1e-8):",
-        table(lqr_h, lqr_rows),
-        "Pendulum swing-up, mpc.pytorch's example (target: all upright, ours / peer <= 0.2):",
-        table(pend_h, pend_rows),
+        lqr_rows and "LQR, infinite horizon (target: peer / ours >= 30 for scipy, max abs K error <= 1e-8):",
+        lqr_rows and table(lqr_h, lqr_rows),
+        pend_rows and "Pendulum swing-up, mpc.pytorch's example (target: all upright, ours / peer <= 0.2):",
+        pend_rows and table(pend_h, pend_rows),
         note,
         f"Load average {load0:.1f} on {os.cpu_count()} logical cores when this started: other processes shared the "
         "machine, so these figures are indicative; re-run the exact command on a quiet machine for the final ones.",

@@ -10,12 +10,15 @@ warm-up, with the solvers interleaved in each round (in rotating order) so that 
   end-to-end pymdptoolbox ``ValueIteration(P, R, ...)`` + ``.run()`` (its constructor checks P and, for VI,
              computes an iteration bound with a loop over states); ours ``TabularMDP(P, R, gamma)`` (checks P)
              + the solve, from the same arrays
-  s/sweep    seconds per pass over P, from the same interleaved solves: ours solve / (sweeps + 1) (the returned
-             Q(V) is one more pass), pymdptoolbox run time / sweeps
+  s/sweep    seconds per pass over P, from the same interleaved solves: ours solve / sweeps (from V = 0 the first
+             sweep reads no P, and the returned Q(V) is one more pass), pymdptoolbox run time / sweeps
   floor      bytes of P read per sweep / copy bandwidth, the bandwidth being 2 * bytes / time of the faster of
              a torch ``copy_`` and a numpy ``copyto`` of a large buffer (read + write) on this machine
 
-Usage: ``python bench/tabular.py [--quick] [--sizes 500 2000 5000] [--threads N] [--out FILE]
+``--device cuda`` runs rlblocks on the GPU (pymdptoolbox stays on the CPU, the only place it runs); it stops with
+an error when no CUDA device is present.
+
+Usage: ``python bench/tabular.py [--quick] [--sizes 500 2000 5000] [--threads N] [--device cpu|cuda] [--out FILE]
 [--update-results bench/RESULTS.md]``.
 """
 
@@ -81,10 +84,7 @@ def copy_bandwidth(nbytes: int, repeats: int) -> dict[str, float]:
 
 def p_bytes(mdp: TabularMDP) -> int:
     """Bytes of P that one Bellman sweep reads: the dense tensor, or the CSR values + indices."""
-    if not mdp.is_sparse:
-        return mdp.P.numel() * mdp.P.element_size()
-    c = mdp._P_rows
-    return sum(t.numel() * t.element_size() for t in (c.values(), c.col_indices(), c.crow_indices()))
+    return mdp.sweep_nbytes
 
 
 def interleaved(fns: dict, repeats: int) -> dict:
@@ -110,13 +110,21 @@ def to_pymdp(mdp: TabularMDP):
             for a in range(A)]
 
 
-def timed_ours(build, solve):
+def sync(device: torch.device | None) -> None:
+    if device is not None and device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed_ours(build, solve, device: torch.device | None = None):
+    """Setup and solve seconds of ours; on CUDA each phase ends with a synchronisation (queued work included)."""
     def fn():
         t0 = now()
         mdp = build()
+        sync(device)
         t1 = now()
         out = solve(mdp)
-        return t1 - t0, now() - t1, out
+        sync(device)
+        return t1 - t0, now() - t1, out.cpu()
     return fn
 
 
@@ -136,12 +144,14 @@ def bench_case(name: str, mdp: TabularMDP, args, bw: float, do_pi: bool) -> tupl
     g, eps = float(mdp.gamma), args.epsilon
     tol = eps * (1 - g) / g
     P, R = to_pymdp(mdp), mdp.R.numpy()
-    raw = {"float64": (mdp.P, mdp.R), "float32": (mdp.P.to(torch.float32), mdp.R.to(torch.float32))}
+    dev = args.device
+    raw = {"float64": (mdp.P.to(dev), mdp.R.to(dev)),
+           "float32": (mdp.P.to(torch.float32).to(dev), mdp.R.to(torch.float32).to(dev))}
     builds = {dt: (lambda r=r: TabularMDP(*r, g)) for dt, r in raw.items()}
     pi_rows, vstar = [], None
     if do_pi:
         fns = {"pymdptoolbox": timed_pymdp(mdpt.PolicyIteration, P, R, g)}
-        fns.update({dt: timed_ours(b, policy_iteration) for dt, b in builds.items()})
+        fns.update({dt: timed_ours(b, policy_iteration, dev) for dt, b in builds.items()})
         res = interleaved(fns, args.repeats)
         ref = res["pymdptoolbox"]
         v_ref, a_ref = torch.tensor(ref[2].V, dtype=torch.float64), torch.tensor(ref[2].policy)
@@ -158,7 +168,7 @@ def bench_case(name: str, mdp: TabularMDP, args, bw: float, do_pi: bool) -> tupl
     if vstar is None:
         vstar = policy_iteration(mdp)["value"]
     fns = {"pymdptoolbox": timed_pymdp(mdpt.ValueIteration, P, R, g, epsilon=eps)}
-    fns.update({dt: timed_ours(b, lambda m: value_iteration(m, tol=tol, stop="span")) for dt, b in builds.items()})
+    fns.update({dt: timed_ours(b, lambda m: value_iteration(m, tol=tol, stop="span"), dev) for dt, b in builds.items()})
     res = interleaved(fns, args.repeats)
     ref = res["pymdptoolbox"]
     v_ref = torch.tensor(ref[2].V, dtype=torch.float64)
@@ -171,7 +181,7 @@ def bench_case(name: str, mdp: TabularMDP, args, bw: float, do_pi: bool) -> tupl
             flag = " (max_iter)" if out.iter == out.max_iter else ""
         else:
             dt, iters, v = key, int(out["iterations"]), out["value"].double()
-            sweep, floor, flag = solve / (iters + 1), p_bytes(builds[key]()) / bw, ""
+            sweep, floor, flag = solve / iters, p_bytes(builds[key]()) / bw, ""
         vi_rows.append([name, mdp.num_states, "VI", "pymdptoolbox" if key == "pymdptoolbox" else "rlblocks", dt,
                         f"{iters}{flag}", solve, setup + solve, ref[1] / solve, (ref[0] + ref[1]) / (setup + solve),
                         sweep, floor, sweep / floor, (v - v_ref).abs().max().item(), (v - vstar).abs().max().item()])
@@ -184,16 +194,35 @@ def bench_large_sparse(side: int, args, bw: float) -> list:
     for dt in (torch.float64, torch.float32):
         t0 = now()
         mdp = gridworld(height=side, width=side, gamma=args.gamma, sparse=True, dtype=dt)
+        if args.device.type != "cpu":
+            mdp = mdp.to(args.device)
+        sync(args.device)
         build = now() - t0
         g = float(mdp.gamma)
         tol = args.epsilon * (1 - g) / g
-        solve_fn = timed_ours(lambda m=mdp: m, lambda m, tol=tol: value_iteration(m, tol=tol, stop="span"))
+        solve_fn = timed_ours(lambda m=mdp: m, lambda m, tol=tol: value_iteration(m, tol=tol, stop="span"), args.device)
         res = interleaved({"vi": solve_fn}, args.repeats)
         _, solve, out = res["vi"]
-        sweep = solve / (int(out["iterations"]) + 1)
+        sweep = solve / int(out["iterations"])
         rows.append([f"open grid {side}x{side}, sparse", mdp.num_states, str(dt).removeprefix("torch."), build,
                      int(out["iterations"]), solve, sweep, p_bytes(mdp) / bw, sweep / p_bytes(mdp) * bw])
     return rows
+
+
+def parse_device(ap: argparse.ArgumentParser, name: str) -> torch.device:
+    """``--device`` as a torch.device; exits with an error that names the fix for an unknown name, or for CUDA on a
+    machine without a CUDA device."""
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        ap.error(f"--device {name!r} is not a torch device; use cpu or cuda (cuda:0, ...)")
+    if device.type not in ("cpu", "cuda"):
+        ap.error(f"--device {name!r}: this benchmark runs on cpu or cuda only")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        ap.error(f"--device {name}: no CUDA device here (torch.cuda.is_available() is False); run with --device cpu")
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        ap.error(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here; pick a smaller index")
+    return device
 
 
 def fmt(x) -> str:
@@ -208,11 +237,16 @@ def table(header: list[str], rows: list[list]) -> str:
 
 
 def environment(args, bws: dict) -> str:
-    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")),
-               platform.processor()) if os.path.exists("/proc/cpuinfo") else platform.processor()
+    cpu = platform.processor()
+    if os.path.exists("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
     vers = ", ".join(f"{p} {md.version(p)}" for p in ("torch", "numpy", "scipy", "pymdptoolbox"))
     bw = ", ".join(f"{k} {v / 1e9:.1f} GB/s" for k, v in bws.items())
-    return (f"CPU: {cpu}, {os.cpu_count()} logical cores; torch threads {torch.get_num_threads()}, numpy BLAS threads "
+    where = (f"rlblocks on {torch.cuda.get_device_name(args.device)}, pymdptoolbox on the CPU"
+             if args.device.type == "cuda" else "everything on the CPU")
+    return (f"CPU: {cpu}, {os.cpu_count()} logical cores ({where}); torch threads {torch.get_num_threads()}, numpy "
+            "BLAS threads "
             f"{args.threads if threadpool_limits else 'default'}; Python {platform.python_version()}; {vers}.\n"
             f"Copy bandwidth ({args.bw_mib} MiB buffer, 2 x bytes / median time): {bw}; the floor uses the max.\n"
             f"gamma {args.gamma}, epsilon {args.epsilon} (tol = epsilon (1 - gamma) / gamma), median of "
@@ -232,10 +266,12 @@ def main(argv=None) -> str:
     ap.add_argument("--bw-mib", type=int, default=2048)
     ap.add_argument("--threads", type=int, default=torch.get_num_threads())
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu", help="where rlblocks runs: cpu or cuda[:index] (pymdptoolbox: the CPU)")
     ap.add_argument("--quick", action="store_true", help="a fast smoke run (small sizes, 2 repeats)")
     ap.add_argument("--out", help="write the markdown report to this file")
     ap.add_argument("--update-results", help=f"replace the '{HEADING}' section of this markdown file")
     args = ap.parse_args(argv)
+    args.device = parse_device(ap, args.device)
     warnings.filterwarnings("ignore", category=sps.SparseEfficiencyWarning)  # pymdptoolbox's own checks
     if args.quick:
         args.sizes, args.maze, args.sparse_side, args.repeats, args.bw_mib = [300, 1000], [6, 30], 100, 2, 256

@@ -114,7 +114,8 @@ def value_iteration(
     residual = torch.full(mdp.batch_shape, float("inf"), dtype=mdp.dtype, device=mdp.device)
     all_live = True  # until some batch element stops, the masking below is the identity: skip it
     for sweep in range(max_iters):
-        diff = bellman_optimality(mdp, v) - v
+        # from v0 = 0 the first sweep is T 0 = max_a r exactly (P 0 = 0): no pass over P
+        diff = (mdp.R.amax(-1) if sweep == 0 and v0 is None else bellman_optimality(mdp, v)) - v
         if stop == "sup":
             stat = diff.abs().amax(-1)
         else:
@@ -201,9 +202,12 @@ def policy_iteration(
         action = as_policy(mdp, policy0).argmax(-1)
     iters = torch.zeros(mdp.batch_shape, dtype=torch.long, device=mdp.device)
     done = torch.zeros(mdp.batch_shape, dtype=torch.bool, device=mdp.device)
-    history, v = [], None
+    history, v, krylov = [], None, True
     for _ in range(max_iters):
-        v = policy_evaluation(mdp, action, method=evaluation, tol=tol, v0=v)["value"]
+        ev = policy_evaluation(mdp, action, method=evaluation, tol=tol, v0=v, krylov=krylov)
+        v = ev["value"]
+        # dense exact: 0 steps means the LU gave the value (BiCGSTAB failed or was not tried): no more attempts
+        krylov = krylov and (mdp.is_sparse or evaluation != "exact" or bool((ev["iterations"] > 0).all()))
         history.append(v)
         q = q_values(mdp, v)
         new_action = _improve(q, action)
@@ -215,7 +219,7 @@ def policy_iteration(
             break
     if not done.all():
         _warn_unconverged("policy_iteration", done, max_iters, "raise max_iters")
-        v = policy_evaluation(mdp, action, method=evaluation, tol=tol, v0=v)["value"]
+        v = policy_evaluation(mdp, action, method=evaluation, tol=tol, v0=v, krylov=krylov)["value"]
         q = q_values(mdp, v)
     # otherwise q = Q(v) from the last improvement step (one pass over P fewer)
     return TensorDict(

@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
-from .linalg import bicgstab
+from .linalg import bicgstab, dense_solve
 from .tabular_mdp import TabularMDP
 
 __all__ = [
@@ -35,6 +35,7 @@ __all__ = [
     "occupancy",
     "performance_difference",
     "check_discounted",
+    "krylov_accepts",
 ]
 
 
@@ -97,7 +98,7 @@ def greedy(q: Tensor) -> Tensor:
 
 def _warn_if_unsolved(rel: Tensor, what: str) -> None:
     rtol = 1e-10 if rel.dtype == torch.float64 else 1e-4
-    if bool((rel > rtol).any()) or not bool(torch.isfinite(rel).all()):
+    if not bool((rel <= rtol).all()):  # NaN too
         warnings.warn(
             f"{what}: the sparse BiCGSTAB solve stopped at relative residual {rel.max().item():.3g} (> {rtol:g}); "
             "the result is not exact. Use float64, method='iterative', or a dense P",
@@ -114,13 +115,75 @@ def _apply_p_pi(mdp: TabularMDP, pi: Tensor, v: Tensor) -> Tensor:
     return (pi * mdp.expected_next(v)).sum(-1)
 
 
+#: Sparse exact evaluation with S <= DENSE_FALLBACK_STATES: BiCGSTAB gets ``min(100, max(2, S // 128))`` steps to
+#: reach relative residual 1e-13 (float64; 1e-6 in float32), then (a slow-mixing MDP such as a long maze, where it
+#: stalls, or a small one, where the LU costs less than its steps) the dense LU of ``I - gamma P^pi`` takes over.
+DENSE_FALLBACK_STATES = 4096
+
+
 def _policy_kernel(mdp: TabularMDP, policy: Tensor, pi: Tensor) -> Tensor:
     """Dense ``P^pi [*B, S, S]``. For action indices, gather the chosen rows: equal to the einsum with the
-    one-hot ``pi`` (1 * p + 0 * p' is exact) without reading the other A - 1 actions' rows of P."""
+    one-hot ``pi`` (1 * p + 0 * p' is exact) without reading the other A - 1 actions' rows of P. A sparse P is
+    scattered entry by entry (``pi(a|s) P(s'|s,a)`` summed over a), never densified over the actions."""
+    if mdp.is_sparse:
+        nb = len(mdp.batch_shape)
+        idx, val = mdp.P.indices(), mdp.P.values()
+        out = torch.zeros(*mdp.batch_shape, mdp.num_states, mdp.num_states, dtype=mdp.dtype, device=mdp.device)
+        w = pi[tuple(idx[: nb + 2])] * val  # pi(a|s) P(s'|s,a), exact for a one-hot pi
+        return out.index_put_((*idx[: nb + 1], idx[nb + 2]), w, accumulate=True)
     if policy.dtype.is_floating_point:
         return mdp.policy_matrix(pi)
     idx = policy.to(mdp.device).long()
-    return mdp.P.gather(-2, idx[..., None, None].expand(*idx.shape, 1, mdp.num_states)).squeeze(-2)
+    S, A = mdp.num_states, mdp.num_actions
+    if mdp.P.is_contiguous():  # whole rows of the [*B * S * A, S] view: ~3x faster than gather's per-entry indices
+        rows = torch.arange(idx.numel(), device=idx.device) * A + idx.reshape(-1)
+        return mdp.P.reshape(-1, S).index_select(0, rows).reshape(*idx.shape, S)
+    return mdp.P.gather(-2, idx[..., None, None].expand(*idx.shape, 1, S)).squeeze(-2)
+
+
+def krylov_accepts(x: Tensor, rel: Tensor, rtol: float) -> Tensor:
+    """Where an iterative solution ``x [*B, S]`` with relative residual ``rel [*B]`` stands for the LU's: ``rel <=
+    rtol`` (NaN never) and ``min_s |x_s| >= 1e-3 max_s |x_s|``. A 2-norm residual says nothing about entries far
+    below the largest (a maze's far states, 1e-244), whose Q(s, .) the per-state tie rule of policy iteration
+    compares: there the LU, as pymdptoolbox, decides."""
+    mag = x.abs()
+    return (rel <= rtol) & (mag.amin(-1) >= 1e-3 * mag.amax(-1))
+
+
+#: Dense exact evaluation (float64): try BiCGSTAB first from this many states on (below, the O(S^3) LU costs less
+#: than BiCGSTAB's per-step overhead: at S = 500 about 3 ms against 10 ms).
+KRYLOV_MIN_STATES = 1000
+
+
+def _solve_dense(m: Tensor, b: Tensor, krylov: bool = True) -> tuple[Tensor, Tensor]:
+    """``x`` with ``m x = b`` (``m [*B, S, S]``) and the BiCGSTAB steps behind it per system (0 where the LU solved it).
+
+    In float64 with S >= ``KRYLOV_MIN_STATES``: 3 BiCGSTAB steps from 0, then (if they cut the residual by 1e-5,
+    i.e. fast mixing) up to ``max(6, S // 300)`` more, whose cost stays well under one LU. A result is kept where its
+    relative residual is <= 1e-13 and ``min |V| >= 1e-3 max |V|`` (:func:`krylov_accepts`); the LU solves the rest.
+    The all-ones direction, where ``I - gamma P^pi`` is worst conditioned (1 - gamma), shifts every Q(s, .) alike,
+    so it cannot change a greedy policy."""
+    S = m.shape[-1]
+    steps = torch.zeros(b.shape[:-1], dtype=torch.long, device=b.device)
+    if not krylov or m.dtype != torch.float64 or S < KRYLOV_MIN_STATES:
+        return dense_solve(m, b), steps
+
+    def matvec(x: Tensor) -> Tensor:
+        return (m @ x.unsqueeze(-1)).squeeze(-1)
+
+    rtol = 1e-13
+    x, steps, rel = bicgstab(matvec, b, rtol=rtol, max_iters=3)  # from 0: the cut below is against |b|
+    if bool((rel <= 1e-5).all()) and not bool((rel <= rtol).all()):
+        x, more, rel = bicgstab(matvec, b, x0=x, rtol=rtol, max_iters=max(6, S // 300))
+        steps = steps + more
+    bad = ~krylov_accepts(x, rel, rtol)
+    if bool(bad.any()):
+        steps = steps.masked_fill(bad, 0)
+        if not b.shape[:-1]:
+            return dense_solve(m, b), steps
+        x = x.clone()
+        x[bad] = dense_solve(m[bad], b[bad])
+    return x, steps
 
 
 def policy_evaluation(
@@ -131,31 +194,49 @@ def policy_evaluation(
     tol: float = 1e-8,
     max_iters: int = 100_000,
     v0: Tensor | None = None,
+    krylov: bool = True,
 ) -> TensorDict:
     """``V^pi``, the unique fixed point of ``T^pi``.
 
-    ``method="exact"`` solves ``(I - gamma P^pi) V = r^pi``: a dense batched LU solve, or on a sparse MDP a
-    matrix-free BiCGSTAB to relative residual 1e-12 (float64) / 1e-6 (float32).
+    ``method="exact"`` solves ``(I - gamma P^pi) V = r^pi``. Dense P: a batched LU solve (:func:`dense_solve`); in
+    float64 with S >= ``KRYLOV_MIN_STATES``, first a few BiCGSTAB steps on the dense matrix, kept when they
+    reach relative residual 1e-13 (a fast-mixing MDP: ~5 steps, ~10 passes over the S x S matrix against an O(S^3)
+    LU), else the LU. Sparse P: a matrix-free BiCGSTAB to relative residual 1e-12 (float64) / 1e-6 (float32), from
+    ``v0``; with S <= ``DENSE_FALLBACK_STATES`` it gets a few steps to reach 1e-13 (float64), then the dense LU
+    solves what it left unconverged (a slow-mixing MDP, where BiCGSTAB stalls).
     ``method="iterative"`` applies ``V_{k+1} = T^pi V_k`` from ``v0`` (zeros) until
     ``max_s |V_{k+1} - V_k| < tol``, each batch element stopping on its own, never past ``max_iters``
     (a warning says so when that limit stops it).
 
-    Returns a TensorDict (batch ``[*B]``) with ``value [*B, S]``, ``iterations [*B]`` (0 for a dense exact
-    solve) and ``residual [*B]`` = ``max_s |T^pi V - V|``.
+    ``krylov=False`` skips the dense BiCGSTAB attempt (policy iteration does after one failed on the MDP).
+
+    Returns a TensorDict (batch ``[*B]``) with ``value [*B, S]``, ``iterations [*B]`` (sweeps; BiCGSTAB steps on a
+    sparse MDP; on a dense one the BiCGSTAB steps behind the value, 0 where the LU gave it) and ``residual [*B]`` =
+    ``max_s |T^pi V - V|``.
     """
     check_discounted(mdp)
     pi = as_policy(mdp, policy)
     r_pi = _reward_pi(mdp, pi)
     g = _gamma(mdp, 1)
+    dense_lu = False
     if method == "exact":
         if mdp.is_sparse:
-            v, iters, rel = bicgstab(lambda x: x - g * _apply_p_pi(mdp, pi, x), r_pi, x0=v0)
-            _warn_if_unsolved(rel, "policy_evaluation(method='exact')")
+            S = mdp.num_states
+            small = S <= DENSE_FALLBACK_STATES
+            budget = {"max_iters": min(100, max(2, S // 128)),
+                      "rtol": 1e-13 if mdp.dtype == torch.float64 else 1e-6} if small else {}
+            v, iters, rel = bicgstab(lambda x: x - g * _apply_p_pi(mdp, pi, x), r_pi, x0=v0, **budget)
+            dense_lu = small and not bool(krylov_accepts(v, rel, budget["rtol"]).all())
+            if not small:
+                _warn_if_unsolved(rel, "policy_evaluation(method='exact')")
         else:
-            p_pi = _policy_kernel(mdp, policy, pi)
-            eye = torch.eye(mdp.num_states, dtype=mdp.dtype, device=mdp.device)
-            v = torch.linalg.solve(eye - g.unsqueeze(-1) * p_pi, r_pi)
+            dense_lu = True
             iters = torch.zeros(mdp.batch_shape, dtype=torch.long, device=mdp.device)
+        if dense_lu:
+            m = _policy_kernel(mdp, policy, pi)  # a fresh tensor: I - gamma P^pi is built in place
+            m.mul_(-g.unsqueeze(-1)).diagonal(dim1=-2, dim2=-1).add_(1.0)
+            v, steps = _solve_dense(m, r_pi, krylov=krylov and not mdp.is_sparse)  # sparse: BiCGSTAB just stalled
+            iters = iters + steps
     elif method == "iterative":
         v = torch.zeros_like(r_pi) if v0 is None else v0.to(r_pi).clone()
         iters = torch.zeros(mdp.batch_shape, dtype=torch.long, device=mdp.device)
@@ -177,11 +258,10 @@ def policy_evaluation(
             )
     else:
         raise ValueError(f"method must be 'exact' or 'iterative'; got {method!r}")
-    if method == "exact" and not mdp.is_sparse:  # P^pi is at hand: S x S, not another pass over all of P
-        p_v = (p_pi @ v.unsqueeze(-1)).squeeze(-1)
+    if dense_lu:  # I - gamma P^pi is at hand: S x S, not another pass over all of P
+        residual = (r_pi - (m @ v.unsqueeze(-1)).squeeze(-1)).abs().amax(-1)
     else:
-        p_v = _apply_p_pi(mdp, pi, v)
-    residual = (r_pi + g * p_v - v).abs().amax(-1)
+        residual = (r_pi + g * _apply_p_pi(mdp, pi, v) - v).abs().amax(-1)
     return TensorDict({"value": v, "iterations": iters, "residual": residual}, batch_size=mdp.batch_shape)
 
 
@@ -231,7 +311,7 @@ def occupancy(
         else:
             eye = torch.eye(mdp.num_states, dtype=mdp.dtype, device=mdp.device)
             m = eye - g.unsqueeze(-1) * mdp.policy_matrix(pi).transpose(-1, -2)
-            d_s = torch.linalg.solve(m, rhs)
+            d_s = dense_solve(m, rhs)
         d = d_s.unsqueeze(-1) * pi
         return d if live is None else d * live.unsqueeze(-1)
     policy = policy.to(device=mdp.device, dtype=mdp.dtype)

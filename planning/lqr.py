@@ -22,9 +22,11 @@ equation (DARE) ``P = C + gamma A^T P A - Q_ux^T Q_uu^{-1} Q_ux`` either by the 
 (``method="riccati"``: value iteration on P) or by its doubling form (``method="doubling"``, the default: the
 structure-preserving doubling algorithm of Chu, Fan, Lin & Wang 2004, whose k-th iterate equals 2^k Riccati steps
 from P = 0, so it converges quadratically; cross terms and discount enter through ``A - B D^{-1} N^T``,
-``C - N D^{-1} N^T`` and ``sqrt(gamma) A, sqrt(gamma) B``). Both report iterations and the DARE residual; converged
-systems of a batch keep iterating (at their fixed point) until the last one stops; :func:`dare_residual` checks a
-solution, and the linear and constant value terms of the stationary solution follow in closed form.
+``C - N D^{-1} N^T`` and ``sqrt(gamma) A, sqrt(gamma) B``). Both report iterations and the DARE residual; in the
+doubling, each system of a batch stops on its own and leaves the batch (its result is that of a solve of it alone),
+in the Riccati iteration converged systems keep iterating (at their fixed point) until the last one stops;
+:func:`dare_residual` checks a solution, and the linear and constant value terms of the stationary solution follow
+in closed form.
 """
 
 from __future__ import annotations
@@ -38,6 +40,8 @@ from torch import Tensor
 from .linalg import mT, mv, sym
 
 __all__ = ["lqr", "dare_residual"]
+
+_CPU_CHUNK = 512  # systems per doubling call on a CPU (see _infinite)
 
 
 def _q_terms(P, p, A, B, C, D, N, c, d, e, gamma):
@@ -57,6 +61,19 @@ def _q_terms(P, p, A, B, C, D, N, c, d, e, gamma):
     return Qxx, Quu, Qux, qx, qu, q0
 
 
+def _q_quadratic(P, A, B, C, D, N, gamma):
+    """The quadratic coefficients ``Qxx, Quu, Qux`` of :func:`_q_terms` from two products:
+    ``[A | B]^T P [A | B] = [[A^T P A, A^T P B], [B^T P A, B^T P B]]``."""
+    n = A.shape[-1]
+    batch = torch.broadcast_shapes(A.shape[:-2], B.shape[:-2])
+    M = torch.cat([A.expand(*batch, *A.shape[-2:]), B.expand(*batch, *B.shape[-2:])], -1)
+    Q = mT(M) @ (P @ M)
+    if not bool((gamma == 1).all()):
+        Q = Q * gamma[..., None, None]
+    Qux = Q[..., n:, :n] if N is None else Q[..., n:, :n] + mT(N)
+    return C + Q[..., :n, :n], D + Q[..., n:, n:], Qux
+
+
 def _prepare(args: dict, n: int, m: int, horizon: int | None, time_varying: bool):
     """Validate shapes, broadcast batch dims, cast to one dtype/device; time-varying inputs get a time dim."""
     tails = {"A": (n, n), "B": (n, m), "C": (n, n), "D": (m, m), "N": (n, m), "c": (n,), "d": (m,),
@@ -71,7 +88,9 @@ def _prepare(args: dict, n: int, m: int, horizon: int | None, time_varying: bool
     if not dtype.is_floating_point:
         raise TypeError(f"the LQR matrices must be floating tensors; got {dtype}")
     flat = [v.detach().reshape(-1).to(present["A"].device, dtype) for v in present.values()]
-    if not bool(torch.isfinite(torch.cat(flat)).all()):  # one pass, one sync; which input: only on failure
+    # a sum is finite when every entry is (NaN and inf propagate); an overflowing sum of finite entries is rechecked
+    if not bool(torch.isfinite(torch.stack([v.sum() for v in flat])).all()) and not all(
+            bool(torch.isfinite(v).all()) for v in flat):  # one sync; which input: only on failure
         names = [k for k, v in zip(present, flat, strict=True) if not bool(torch.isfinite(v).all())]
         raise ValueError(f"the LQR inputs must be finite: {', '.join(names)} has NaN or inf entries")
     device = present["A"].device
@@ -155,7 +174,9 @@ def lqr(
         gamma: discount (float or ``[*B]``); infinite-horizon costs with noise or linear terms need gamma < 1.
         method: infinite horizon only, ``"doubling"`` (default) or ``"riccati"``.
         tol, max_iters: infinite-horizon stopping rule ``max |P_{k+1} - P_k| <= tol max(1, max |P_{k+1}|)``
-            (default tol 1e-13 in float64, 1e-6 in float32; max_iters 100 doubling / 100_000 Riccati steps).
+            (default tol 1e-13 in float64, 1e-6 in float32; max_iters 100 doubling / 100_000 Riccati steps). The
+            doubling uses ``max(1, max_i |P_ii|)`` (the same for a PSD P) and stops a step sooner when its bound on
+            ``max |P* - P_k|`` (from ``A_k``, see ``_doubling``) meets the same threshold.
 
     Returns:
         A TensorDict with batch size ``[*B]`` holding, for a finite horizon, ``K [*B, T, m, n]``, ``k [*B, T, m]``
@@ -217,7 +238,7 @@ def _finite(x: dict, batch, g: Tensor, T: int) -> TensorDict:
 def dare_residual(P, A, B, C, D, N=None, gamma=1.0) -> Tensor:
     """``max |Ric(P) - P| / max(1, max |P|)`` per system, with ``Ric`` the (discounted) Riccati map."""
     g = torch.as_tensor(gamma, dtype=P.dtype, device=P.device).expand(P.shape[:-2])
-    Qxx, Quu, Qux, *_ = _q_terms(P, torch.zeros_like(P[..., 0]), A, B, C, D, N, None, None, None, g)
+    Qxx, Quu, Qux = _q_quadratic(P, A, B, C, D, N, g)
     return _relative_residual(Qxx - mT(Qux) @ torch.linalg.solve(Quu, Qux), P)
 
 
@@ -244,37 +265,25 @@ def _infinite(x: dict, batch, g: Tensor, method: str, tol, max_iters) -> TensorD
             raise ValueError("method='doubling' needs D positive definite; use method='riccati' for a singular D")
         Ak, Hk = A, C
         if N is not None:
-            Ak = A - B @ torch.cholesky_solve(mT(N), L)
-            Hk = sym(C - N @ torch.cholesky_solve(mT(N), L))
-        Ak = gm.sqrt() * Ak
-        Gk = sym(gm * (B @ torch.cholesky_solve(mT(B), L)))
-        n = A.shape[-1]
-        eye = torch.eye(n, dtype=A.dtype, device=A.device)
-        # [A_k | G_k] lives transposed in one C-contiguous [N, 2n, n] buffer: the column-major right-hand side LAPACK
-        # wants (no cat or copy per step), and the solution comes back column-major, i.e. its transpose contiguous
-        AGT = torch.cat([mT(Ak), mT(Gk)], -2).reshape(-1, 2 * n, n)
-        Hk, done, iters = Hk.reshape(-1, n, n), done.reshape(-1), iters.reshape(-1)
-        for _ in range(max_iters):  # converged systems keep iterating at their fixed point (no masking)
-            AkT, GkT = AGT[:, :n], AGT[:, n:]
-            W = torch.bmm(mT(GkT), Hk).add_(eye)  # I + G_k H_k
-            XT = mT(torch.linalg.solve(W, mT(AGT)))  # (W^-1 [A_k | G_k])^T
-            AWT = torch.bmm(XT, AkT)  # [A_k W^-1 A_k | A_k W^-1 G_k]^T
-            H_new = torch.bmm(AkT, torch.bmm(Hk, mT(XT[:, :n]))).add_(Hk)  # H_k + A_k^T H_k W^-1 A_k
-            AWT[:, n:] = torch.bmm(mT(AkT), AWT[:, n:]).add_(GkT)  # (G_k + A_k W^-1 G_k A_k^T)^T
-            AGT = AWT
-            iters += (~done).long()
-            ok, over = converged(H_new, Hk)
-            done |= ok
-            Hk = H_new
-            if (done | over).all():
-                break
+            DinvNT = torch.cholesky_solve(mT(N), L)
+            Ak, Hk = A - B @ DinvNT, sym(C - N @ DinvNT)
+        F = torch.linalg.solve_triangular(L, mT(B), upper=False)  # L^-1 B^T, so B D^-1 B^T = F^T F
+        Gk = mT(F) @ F
+        if not bool((g == 1).all()):
+            Ak, Gk = gm.sqrt() * Ak, gm * Gk
+        Gk = sym(Gk)
+        flat = (-1, *A.shape[-2:])
+        # on a CPU, chunks of 512 systems keep each step's working set (~10 KB a system) near the L2 cache
+        chunk = _CPU_CHUNK if A.device.type == "cpu" else max(1, Hk.numel())
+        parts = [_doubling(*xs, tol, max_iters) for xs in zip(
+            *(v.reshape(flat).split(chunk) for v in (mT(Ak), Gk, Hk)), strict=True)]
+        Hk, done, iters = (torch.cat(v) for v in zip(*parts, strict=True))
         P, done, iters = sym(Hk).reshape(A.shape), done.reshape(batch), iters.reshape(batch)
     elif method == "riccati":
         max_iters = 100_000 if max_iters is None else max_iters
         P = C
-        zero = torch.zeros_like(C[..., 0])
         for _ in range(max_iters):
-            Qxx, Quu, Qux, *_ = _q_terms(P, zero, A, B, C, D, N, None, None, None, g)
+            Qxx, Quu, Qux = _q_quadratic(P, A, B, C, D, N, g)
             P_new = sym(Qxx - mT(Qux) @ torch.linalg.solve(Quu, Qux))
             iters += (~done).long()
             ok, over = converged(P_new, P)
@@ -284,7 +293,9 @@ def _infinite(x: dict, batch, g: Tensor, method: str, tol, max_iters) -> TensorD
                 break
     else:
         raise ValueError(f"method must be 'doubling' or 'riccati'; got {method!r}")
-    diverged = ~torch.isfinite(P).all(-1).all(-1)
+    diverged = ~torch.isfinite(P.sum((-1, -2)))  # NaN and inf propagate into the sum
+    if diverged.any():
+        diverged = ~torch.isfinite(P).all(-1).all(-1)  # a sum of finite entries may overflow: the exact test
     if diverged.any():
         cause = _unreachable(x, g, diverged, batch) or (
             "(A, B) passes the PBH test (stabilisable), so this is numerical: check the scale of A, B, C and D, or use "
@@ -294,6 +305,79 @@ def _infinite(x: dict, batch, g: Tensor, method: str, tol, max_iters) -> TensorD
     out = _stationary(x, P, g, iters, batch)
     _check_closed_loop(x, g, out["K"], done, method, tol, max_iters, batch)
     return out
+
+
+def _doubling(AT: Tensor, G: Tensor, H: Tensor, tol: float, max_iters: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The doubling iteration on flat ``[N, n, n]`` inputs ``A^T, G, H``; returns ``(H, done, iterations)``.
+
+    ``A_{k+1} = A_k W^-1 A_k``, ``G_{k+1} = G_k + A_k W^-1 G_k A_k^T``, ``H_{k+1} = H_k + A_k^T H_k W^-1 A_k`` with
+    ``W = I + G_k H_k``. A system stops when ``max |H_{k+1} - H_k| <= tol s`` or, a step sooner, when a bound on
+    ``max |H* - H_k|`` is (``s = max(1, max_i |H_ii|)``, which is ``max(1, max |H|)`` for a PSD ``H``); stopped (and
+    overflowed) systems leave the batch, so each system's result is that of a solve of it alone, and the last
+    steps, which few systems need, cost little.
+    """
+    N, n = H.shape[:2]
+    H_out, done = H.clone(), torch.zeros(N, dtype=torch.bool, device=H.device)
+    iters = torch.zeros(N, dtype=torch.long, device=H.device)
+    if N == 0:
+        return H_out, done, iters
+    idx = torch.arange(N, device=H.device)  # the systems still iterating
+    # [A_k^T; G_k] in one C-contiguous [N, 2n, n] tensor: its transpose [A_k | G_k] is the column-major right-hand
+    # side LAPACK wants
+    AG, Hk = torch.cat([AT, G], -2), H
+    eye = torch.eye(n, dtype=H.dtype, device=H.device)
+
+    def leave(stop: Tensor, H_now: Tensor, steps: int, converged: Tensor | None = None) -> Tensor | None:
+        """Store the stopping systems' H and step count; returns the mask of those that go on (None: none does)."""
+        nonlocal idx
+        iters[idx[stop]] = steps
+        H_out[idx[stop]] = H_now[stop]
+        done[idx[stop]] = stop[stop] if converged is None else converged[stop]
+        keep = ~stop
+        idx = idx[keep]
+        return keep if idx.numel() else None
+
+    for step in range(max_iters + 1):
+        AkT = AG[:, :n]
+        ATH = torch.bmm(AkT, Hk)
+        # H* - H_k <= A_k^T H* A_k (PSD order), so max |H* - H_k| <= max_i (A_k^T H* A_k)_ii
+        # <= max_i (A_k^T H_k A_k)_ii + a^2 ||H_k||_F / (1 - a), a = ||A_k||_F^2 (H* <= H_k / (1 - a) in that term);
+        # the first term is <= a ||H_k||_F <= a n s for a PSD H_k, so it is computed only once that could meet tol
+        a = torch.linalg.vector_norm(AkT, dim=(-1, -2)).square_()
+        if bool((a <= 1e4 * tol / n).any()):
+            scale = Hk.diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp_min_(1.0)
+            tail = a * a * torch.linalg.matrix_norm(Hk) / (1 - a).clamp_min_(0.0)
+            bound = (ATH * AkT).sum(-1).amax(-1).add_(tail)
+            stop = (bound <= tol * scale) & (a < 1)  # (1 - a) <= 0 gives inf or NaN: never stops here
+            if bool(stop.any()):
+                keep = leave(stop, Hk, step)
+                if keep is None:
+                    break
+                AG, Hk, ATH = AG[keep], Hk[keep], ATH[keep]
+                AkT = AG[:, :n]
+        if step == max_iters:
+            leave(torch.ones_like(idx, dtype=torch.bool), Hk, step, torch.zeros_like(idx, dtype=torch.bool))
+            break
+        # W = I + G_k H_k, column-major as LAPACK factors it (in place): the transpose of a row-major I + H_k G_k.
+        # W is singular only after an overflow (NaN follows)
+        LU = torch.baddbmm(eye, Hk, AG[:, n:]).mT
+        piv = torch.empty(LU.shape[:-1], dtype=torch.int32, device=LU.device)
+        torch.linalg.lu_factor_ex(LU, out=(LU, piv, torch.empty(LU.shape[0], dtype=torch.int32, device=LU.device)))
+        XT = torch.linalg.lu_solve(LU, piv, AG.mT).mT  # (W^-1 [A_k | G_k])^T = [X_A^T; X_G^T], contiguous
+        AG_new = torch.bmm(XT, AkT)  # [A_{k+1}^T; (A_k X_G)^T]
+        AG_new[:, n:] = torch.baddbmm(AG[:, n:], AkT.mT, AG_new[:, n:])  # G_{k+1} = G_k + A_k X_G A_k^T
+        dH = torch.bmm(ATH, XT[:, :n].mT)  # H_{k+1} - H_k = A_k^T H_k X_A
+        H_new = dH + Hk
+        scale = H_new.diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp_min_(1.0)
+        ok = dH.abs_().amax((-1, -2)) <= tol * scale
+        stop = ok | ~torch.isfinite(scale)  # an overflowed system (inf / NaN) never converges: it leaves unconverged
+        AG, Hk = AG_new, H_new
+        if bool(stop.any()):
+            keep = leave(stop, Hk, step + 1, ok)
+            if keep is None:
+                break
+            AG, Hk = AG[keep], Hk[keep]
+    return H_out, done, iters
 
 
 def _which(mask: Tensor, batch) -> str:
@@ -414,7 +498,7 @@ def _stationary(x: dict, P: Tensor, g: Tensor, iters: Tensor, batch) -> TensorDi
     A, B, C, D, N, e = x["A"], x["B"], x["C"], x["D"], x.get("N"), x.get("offset")
     n = A.shape[-1]
     zero = torch.zeros_like(P[..., 0])
-    Qxx, Quu, Qux, *_ = _q_terms(P, zero, A, B, C, D, N, None, None, None, g)
+    Qxx, Quu, Qux = _q_quadratic(P, A, B, C, D, N, g)
     L = torch.linalg.cholesky(Quu)
     K = torch.cholesky_solve(Qux, L)
     residual = _relative_residual(Qxx - mT(Qux) @ K, P)  # dare_residual(P, ...), reusing Q and K

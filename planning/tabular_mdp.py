@@ -216,6 +216,14 @@ class TabularMDP:
 
     # ------------------------------------------------------------------ conveniences
     @property
+    def sweep_nbytes(self) -> int:
+        """Bytes of P that one :meth:`expected_next` reads: the dense tensor, or the CSR values and indices."""
+        if not self.is_sparse:
+            return self.P.numel() * self.P.element_size()
+        c = self._P_rows
+        return sum(t.numel() * t.element_size() for t in (c.values(), c.col_indices(), c.crow_indices()))
+
+    @property
     def shape(self) -> tuple[int, ...]:
         return (*self.batch_shape, self.num_states, self.num_actions)
 
