@@ -21,6 +21,10 @@ with eps 1e-5 for both):
   gamma 0.9 and learning rate 1e-3 on Pendulum-v1 (the rl-zoo settings); 0.99 and 3e-4 (PPO) / 1e-3 (TRPO) on
   Hopper-v5 (the libraries' defaults)
 
+Our rows run the recipes' default ``--update auto`` (the fused minibatch steps of
+``rlblocks.losses.fused_ppo_update``; with ``--compile true`` or TorchRL's loss, ``OnPolicyUpdate``); the
+``--update plain`` rows run ``OnPolicyUpdate`` over the same loss, for the ratio of the two in one run.
+
 ``envs`` is the number of env copies stepped together: ours always runs ``--envs`` of them in one process
 (``rlblocks.collectors.VectorGymEnv`` under TorchRL's ``Collector``); the peer runs once with one env
 (its usual set-up, the reference of the issue's speed figures) and once with ``--envs`` (``DummyVecEnv``, the
@@ -63,11 +67,13 @@ TASKS = {
 # (label, library, algorithm, envs: "ours" = --envs, or a number, extra recipe flags)
 CONFIGS = [
     ("rlblocks PPOLoss", "ours", "ppo", "ours", []),
+    ("rlblocks PPOLoss, --update plain", "ours", "ppo", "ours", ["--update", "plain"]),
     ("rlblocks PPOLoss, --compile true", "ours", "ppo", "ours", ["--compile", "true"]),
     ("rlblocks loop + TorchRL ClipPPOLoss", "ours", "torchrl-ppo", "ours", []),
     ("stable-baselines3 PPO", "sb3", "ppo", 1, []),
     ("stable-baselines3 PPO", "sb3", "ppo", "ours", []),
     ("rlblocks TRPOLoss", "ours", "trpo", "ours", []),
+    ("rlblocks TRPOLoss, --update plain", "ours", "trpo", "ours", ["--update", "plain"]),
     ("rlblocks TRPOLoss, --compile true", "ours", "trpo", "ours", ["--compile", "true"]),
     ("rlblocks TRPOLoss, --damped-step-size true", "ours", "trpo", "ours", ["--damped-step-size", "true"]),
     ("rlblocks TRPOLoss, sb3-contrib's step size and KL direction", "ours", "trpo", "ours",
@@ -197,6 +203,11 @@ def report(results: dict, args) -> str:
         if ours and clip:
             lines += ["", "rlblocks PPOLoss / TorchRL ClipPPOLoss in the identical loop: "
                       f"wall {ratio(ours, clip, 'wall')}, CPU {ratio(ours, clip, 'cpu')}."]
+        for name in ("PPOLoss", "TRPOLoss"):
+            fused, plain = (results.get((task, f"rlblocks {name}{tag}", "ours")) for tag in ("", ", --update plain"))
+            if fused and plain:
+                lines += ["", f"rlblocks {name}, fused update (the default) / --update plain: "
+                          f"wall {ratio(fused, plain, 'wall')}, CPU {ratio(fused, plain, 'cpu')}."]
         lines.append("")
     return "\n".join(lines)
 

@@ -9,7 +9,10 @@ process CPU time, so that the load of a shared machine inflates all alike rather
   update      one learning step on a 1024-frame batch: GAE + 10 epochs of 64-sample minibatches (PPO), or the
               trust-region step + 10 epochs of 128-sample critic minibatches (TRPO)
 
-Usage: ``python bench/policy_gradient_ablation.py [--repeats 5]``.
+  breakdown   ``--breakdown-only``: one batch's parts (Gymnasium's own steps, collection, GAE, minibatch steps of
+              ``OnPolicyUpdate`` and of ``FusedPPOUpdate``) beside stable-baselines3's update
+
+Usage: ``python bench/policy_gradient_ablation.py [--repeats 5] [--breakdown-only]``.
 """
 
 from __future__ import annotations
@@ -91,8 +94,9 @@ def time_collection(make, policy, batches: int = 3) -> float:
 
 
 def update_variant(algo: str, policy: str, functional: bool, fast_optim: bool, lean_minibatches: bool,
-                   critic_only: bool = True):
-    """A closure running one update on a fixed collected batch with the given switches."""
+                   critic_only: bool = True, fused: bool = False, parts: dict | None = None):
+    """A closure running one update on a fixed collected batch with the given switches (``parts``: filled with the
+    loss and the batch, for the per-part timings)."""
     from torchrl.collectors import Collector
 
     from rlblocks.losses import OnPolicyUpdate
@@ -147,6 +151,14 @@ def update_variant(algo: str, policy: str, functional: bool, fast_optim: bool, l
                     torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=fast_optim or None)
                 optim.step()
 
+    if parts is not None:
+        parts.update(loss=loss, batch=batch)
+    if fused:
+        from rlblocks.losses.fused_ppo_update import FusedPPOUpdate
+
+        update = FusedPPOUpdate(loss, optim, epochs=cfg.epochs, minibatch_size=cfg.minibatch_size,
+                                max_grad_norm=cfg.max_grad_norm)
+        return lambda: update(batch.clone())
     if lean_minibatches:
         update = OnPolicyUpdate(loss, optim, epochs=cfg.epochs, minibatch_size=cfg.minibatch_size,
                                 max_grad_norm=cfg.max_grad_norm)
@@ -194,12 +206,84 @@ def median_rotating(fns: dict, repeats: int) -> dict:
     return {k: statistics.median(v) for k, v in times.items()}
 
 
+def gymnasium_steps(frames: int = 1024, n: int = 8) -> float:
+    """CPU seconds of ``frames`` raw Gymnasium Pendulum-v1 steps over ``n`` copies (the floor of collection)."""
+    import gymnasium as gym
+    import numpy as np
+
+    envs = [gym.make("Pendulum-v1", disable_env_checker=True) for _ in range(n)]
+    for i, env in enumerate(envs):
+        env.reset(seed=i)
+    action = np.zeros(1, dtype=np.float32)
+    t = time.process_time()
+    for _ in range(frames // n):
+        for env in envs:
+            env.step(action)
+    return time.process_time() - t
+
+
+def breakdown(repeats: int) -> list[str]:
+    """Where one 1024-frame PPO / TRPO batch's CPU time goes: Gymnasium's own steps, the collection, GAE, the
+    minibatch steps (plain: OnPolicyUpdate; fused: FusedPPOUpdate), and stable-baselines3's update beside."""
+    from rlblocks.collectors.vector_gym_env import VectorGymEnv
+
+    rows = {}
+    for algo in ("ppo", "trpo"):
+        parts: dict = {}
+        plain = update_variant(algo, "normal", False, True, True, True, False, parts)
+        fused = update_variant(algo, "normal", False, True, True, True, True)
+        loss, batch = parts["loss"], parts["batch"]
+
+        def gae(loss=loss, batch=batch):
+            with torch.no_grad():
+                loss.value_estimator(batch.clone())
+
+        fns = {f"{algo} GAE": gae, f"{algo} update, plain": plain, f"{algo} update, fused": fused,
+               f"{algo} SB3 update": sb3_update(algo)}
+        rows.update(median_rotating(fns, repeats))
+    seconds = {"gymnasium": gymnasium_steps,  # each returns the CPU seconds of one batch's part (no set-up)
+               "collection": lambda: time_collection(lambda: VectorGymEnv("Pendulum-v1", 8), "sampler") * 1024e-6,
+               "sb3 collection": lambda: sb3_collection(8) * 1024e-6}
+    for key, fn in seconds.items():
+        rows[key] = statistics.median(fn() for _ in range(max(1, repeats // 2)))
+    ms = {k: v * 1e3 for k, v in rows.items()}
+    lines = ["| per 1024-frame batch (Pendulum-v1, 8 envs), CPU ms | PPO plain | PPO fused | TRPO plain | TRPO fused |",
+             "|---|---|---|---|---|",
+             f"| Gymnasium's own 1024 steps (the floor of collection) | {ms['gymnasium']:.0f} | | | |",
+             f"| collection (Collector, VectorGymEnv x 8, GaussianSampler; gymnasium included) | {ms['collection']:.0f}"
+             " | = | = | = |"]
+    for part in ("GAE", "steps"):
+        cells = []
+        for algo in ("ppo", "trpo"):
+            for kind in ("plain", "fused"):
+                total = ms[f"{algo} update, {kind}"]
+                cells.append(f"{ms[f'{algo} GAE']:.1f}" if part == "GAE" else f"{total - ms[f'{algo} GAE']:.0f}")
+        label = "GAE (TorchRL's, once per batch)" if part == "GAE" else (
+            "minibatch steps (+ TRPO's actor step), update minus GAE")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    totals = [ms["collection"] + ms[f"{a} update, {k}"] for a in ("ppo", "trpo") for k in ("plain", "fused")]
+    lines.append("| collection + update | " + " | ".join(f"{t:.0f}" for t in totals) + " |")
+    sb3 = ms["sb3 collection"]
+    lines.append(f"| SB3 collection (DummyVecEnv x 8) | {sb3:.0f} | = | = | = |")
+    lines.append(f"| SB3 / sb3-contrib update | {ms['ppo SB3 update']:.0f} | = | {ms['trpo SB3 update']:.0f} | = |")
+    lines.append(f"| SB3 / sb3-contrib collection + update | {sb3 + ms['ppo SB3 update']:.0f} | = | "
+                 f"{sb3 + ms['trpo SB3 update']:.0f} | = |")
+    return lines
+
+
 def main(argv=None) -> str:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--breakdown-only", action="store_true",
+                        help="only the per-part table of one batch (collection, GAE, minibatch steps)")
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore")
     torch.set_num_threads(1)
+    if args.breakdown_only:
+        lines = [f"Load average before: {os.getloadavg()[0]:.1f}", "", *breakdown(args.repeats), "",
+                 f"Load average after: {os.getloadavg()[0]:.1f}"]
+        print("\n".join(lines))
+        return "\n".join(lines)
     lines = [f"Load average before: {os.getloadavg()[0]:.1f}", "", "| collection variant | CPU us / frame |",
              "|---|---|"]
     coll = {name: (lambda m=make, p=pol: time_collection(m, p)) for name, make, pol in collection_variants()}
@@ -222,8 +306,10 @@ def main(argv=None) -> str:
         ]
         if algo == "trpo":
             steps.append(("+ critic_loss (no actor pass per critic minibatch)", "normal", False, True, False, True))
-        steps.append(("+ select keys, one gather per epoch (epoch_minibatches) = now", "normal", False, True, True,
-                      True))
+        steps.append(("+ select keys, one gather per epoch (epoch_minibatches) = --update plain", "normal", False,
+                      True, True, True))
+        steps.append(("+ FusedPPOUpdate: plain tensors, hand-written gradients, one flat gradient buffer, the fused "
+                      "Adam kernel called directly = --update fused (now)", "normal", False, True, True, True, True))
         fns = {name: update_variant(algo, *switches) for name, *switches in steps}
         fns["SB3"] = sb3_update(algo)
         med = median_rotating(fns, args.repeats)

@@ -6,11 +6,13 @@
 TorchRL's ``ClipPPOLoss`` and ``ReinforceLoss`` (constructor, keys, outputs, composite actions, keyword calls), and
 all four read TorchRL's keys and value estimators, so they swap with TorchRL's losses in the same loop. TRPO and
 NPG share their base, ``TrustRegionLoss`` (:mod:`.trust_region`). ``FittedQLoss`` is fitted Q-iteration's loss.
-``OnPolicyUpdate`` (:mod:`.on_policy_update`) is what one collected batch does to any of them (or to TorchRL's).
+``OnPolicyUpdate`` (:mod:`.on_policy_update`) is what one collected batch does to any of them (or to TorchRL's);
+``FusedPPOUpdate`` (:mod:`.fused_ppo_update`) takes the same steps for PPO and TRPO/NPG's critic on plain tensors.
 """
 
 from . import functional, natural_gradient
 from .fitted_q import FittedQLoss, double_q_learning_target, q_learning_target
+from .fused_ppo_update import FusedPPOUpdate
 from .npg import NPGLoss
 from .on_policy_update import OnPolicyUpdate, epoch_minibatches, loss_data_keys
 from .ppo import PPOLoss
@@ -22,6 +24,7 @@ __all__ = [
     "FittedQLoss",
     "double_q_learning_target",
     "q_learning_target",
+    "FusedPPOUpdate",
     "NPGLoss",
     "OnPolicyUpdate",
     "PPOLoss",

@@ -5,9 +5,11 @@ a seeded env and MLP actor-critic (stable-baselines3's set-up: orthogonal init, 
 Gaussian whose samples the env clips to the bounds, Adam eps 1e-5, standardised advantages, 0.5 x MSE critic), the
 loss (ours, :class:`rlblocks.losses.PPOLoss`, or with ``--loss torchrl-ppo`` TorchRL's ``ClipPPOLoss`` in the
 identical loop) with TorchRL's GAE, the update (:class:`rlblocks.losses.OnPolicyUpdate`: GAE once per batch, then
-``--epochs`` passes of ``--minibatch-size`` shuffled minibatches), and the shared loop
-(:func:`rlblocks.recipes.training.train_on_policy`: collection on ``--backend direct|process|ray``, CSV logs and a
-``metrics.csv``, checkpoints for ``--resume``, the evaluation and the learning-curve PNG).
+``--epochs`` passes of ``--minibatch-size`` shuffled minibatches; ``--update auto``, the default, runs its fused twin
+:class:`rlblocks.losses.fused_ppo_update.FusedPPOUpdate` where it covers the loss: the same steps on plain tensors),
+and the shared loop (:func:`rlblocks.recipes.training.train_on_policy`: collection on ``--backend
+direct|process|ray``, CSV logs and a ``metrics.csv``, checkpoints for ``--resume``, the evaluation and the
+learning-curve PNG).
 
     rlblocks run ppo-pendulum --total-frames 100000 --seed 0
     rlblocks run ppo-pendulum --backend ray --workers 2 --num-envs 4
@@ -17,8 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import torch
-
+from rlblocks.losses.fused_ppo_update import UPDATES, make_on_policy_update
 from rlblocks.recipes._config import flag
 from rlblocks.recipes.common import make_adam
 from rlblocks.recipes.training import OnPolicyConfig, build_actor_critic, parse_on_policy, train_on_policy
@@ -42,6 +43,9 @@ class Config(OnPolicyConfig):
     clip_epsilon: float = flag(0.2, "PPO clip range", range="(0, inf)")
     entropy_coeff: float = flag(0.0, "PPO entropy bonus", range="[0, inf)")
     compile: bool = flag(False, "torch.compile the minibatch loss (pays on long runs)", shapes_run=False)
+    update: str = flag("auto", "minibatch steps: fused (plain tensors, hand-written gradients: the same steps, ~4x "
+                       "faster), plain (OnPolicyUpdate over the loss), auto (fused where it covers the networks and "
+                       "loss, and --compile is off)", choices=UPDATES, shapes_run=False)
 
 
 def make_loss(cfg: Config, actor, critic):
@@ -60,15 +64,15 @@ def make_loss(cfg: Config, actor, critic):
 
 
 def main(argv=None, prog: str = "ppo", defaults: dict | None = None) -> dict:
-    from rlblocks.losses import OnPolicyUpdate
-
     cfg = parse_on_policy(Config, PRESETS, argv, prog=prog, defaults=defaults, description=__doc__.splitlines()[0])
     env, actor, critic = build_actor_critic(cfg)
     loss = make_loss(cfg, actor, critic)
     optim = make_adam(loss.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
-    update = OnPolicyUpdate(loss, optim, epochs=cfg.epochs, minibatch_size=cfg.minibatch_size,
-                            max_grad_norm=cfg.max_grad_norm,
-                            minibatch_loss=torch.compile(loss) if cfg.compile else None)
+    try:
+        update = make_on_policy_update(loss, optim, update=cfg.update, compile=cfg.compile, epochs=cfg.epochs,
+                                       minibatch_size=cfg.minibatch_size, max_grad_norm=cfg.max_grad_norm)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     return train_on_policy(cfg, prog=prog, name=cfg.loss, env=env, actor=actor, loss=loss, optimizer=optim,
                            update=update)
 

@@ -6,8 +6,10 @@ region's), a seeded env and MLP actor-critic (stable-baselines3's set-up), the l
 (:class:`rlblocks.losses.TRPOLoss`: a conjugate-gradient natural direction and a KL line search; ``--loss npg``:
 :class:`rlblocks.losses.NPGLoss`, the normalised natural step) with TorchRL's GAE, the update
 (:class:`rlblocks.losses.OnPolicyUpdate`: one trust-region actor step per batch, then ``--epochs`` passes of critic
-minibatches with Adam), and the shared loop (:func:`rlblocks.recipes.training.train_on_policy`). The presets use
-sb3-contrib TRPO's critic set-up (10 epochs of 128-sample MSE steps, no gradient clipping, 15 CG iterations).
+minibatches with Adam; ``--update auto``, the default, takes those critic steps with
+:class:`rlblocks.losses.fused_ppo_update.FusedPPOUpdate`: the same steps on plain tensors), and the shared loop
+(:func:`rlblocks.recipes.training.train_on_policy`). The presets use sb3-contrib TRPO's critic set-up (10 epochs of
+128-sample MSE steps, no gradient clipping, 15 CG iterations).
 
     rlblocks run trpo-pendulum --total-frames 100000 --seed 0
 """
@@ -16,8 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import torch
-
+from rlblocks.losses.fused_ppo_update import UPDATES, make_on_policy_update
 from rlblocks.recipes._config import flag
 from rlblocks.recipes.common import make_adam
 from rlblocks.recipes.training import OnPolicyConfig, build_actor_critic, parse_on_policy, train_on_policy
@@ -50,6 +51,9 @@ class Config(OnPolicyConfig):
         "TRPO: the KL over action dims, sum (the joint policy's, the paper's) or mean (sb3-contrib's)",
         choices=("sum", "mean"))
     compile: bool = flag(False, "torch.compile the critic's minibatch loss (pays on long runs)", shapes_run=False)
+    update: str = flag("auto", "minibatch steps: fused (plain tensors, hand-written gradients: the same steps, ~4x "
+                       "faster), plain (OnPolicyUpdate over the loss), auto (fused where it covers the networks and "
+                       "loss, and --compile is off)", choices=UPDATES, shapes_run=False)
 
 
 def make_loss(cfg: Config, actor, critic):
@@ -70,15 +74,15 @@ def make_loss(cfg: Config, actor, critic):
 
 
 def main(argv=None, prog: str = "trpo", defaults: dict | None = None) -> dict:
-    from rlblocks.losses import OnPolicyUpdate
-
     cfg = parse_on_policy(Config, PRESETS, argv, prog=prog, defaults=defaults, description=__doc__.splitlines()[0])
     env, actor, critic = build_actor_critic(cfg)
     loss = make_loss(cfg, actor, critic)
     optim = make_adam(critic.parameters(), lr=cfg.lr, eps=cfg.adam_eps)  # the actor moves by the trust-region step
-    update = OnPolicyUpdate(loss, optim, epochs=cfg.epochs, minibatch_size=cfg.minibatch_size,
-                            max_grad_norm=cfg.max_grad_norm,
-                            minibatch_loss=torch.compile(loss.critic_loss) if cfg.compile else None)
+    try:
+        update = make_on_policy_update(loss, optim, update=cfg.update, compile=cfg.compile, epochs=cfg.epochs,
+                                       minibatch_size=cfg.minibatch_size, max_grad_norm=cfg.max_grad_norm)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     return train_on_policy(cfg, prog=prog, name=cfg.loss, env=env, actor=actor, loss=loss, optimizer=optim,
                            update=update)
 
