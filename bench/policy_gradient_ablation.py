@@ -103,8 +103,7 @@ def update_variant(algo: str, policy: str, functional: bool, fast_optim: bool, l
     from rlblocks.modules import mlp_actor_critic
     from rlblocks.recipes import ppo, trpo
     from rlblocks.recipes._config import parse_config
-    from rlblocks.recipes.common import make_adam
-    from rlblocks.recipes.training import make_env
+    from rlblocks.recipes.training import make_adam, make_env
 
     flags = ["--loss", algo, "--policy", policy, "--critic-coeff", "0.5" if algo == "ppo" else "1.0",
              "--critic-loss", "l2", "--normalize-advantage", "true", "--adam-eps", "1e-5", "--gamma", "0.9"]

@@ -113,7 +113,7 @@ def make_updates() -> tuple[dict, object]:
 
     from rlblocks.losses import OnPolicyUpdate, PPOLoss
     from rlblocks.losses.fused_ppo_update import FusedPPOUpdate
-    from rlblocks.recipes.common import make_adam
+    from rlblocks.recipes.training import make_adam
 
     torch.manual_seed(0)
     actor, critic = make_modules()

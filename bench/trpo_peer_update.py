@@ -21,8 +21,7 @@ from tensordict import TensorDict
 
 from rlblocks.losses import TRPOLoss
 from rlblocks.modules import mlp_actor_critic
-from rlblocks.recipes.common import make_adam
-from rlblocks.recipes.training import make_env
+from rlblocks.recipes.training import make_adam, make_env
 
 
 def _linears(module):

@@ -20,16 +20,10 @@ import torch
 from tqdm import tqdm
 
 from rlblocks.recipes._config import flag, parse_config, registered_env, valid_device
-from rlblocks.recipes.common import (
-    RunDir,
-    RunLog,
-    ensure_dataset,
-    load_checkpoint,
-    plot_learning_curve,
-    recipe_name,
-    save_checkpoint,
-    seed_everything,
-)
+from rlblocks.recipes.checkpoint import load_checkpoint, save_checkpoint, seed_everything
+from rlblocks.recipes.demo_folders import ensure_dataset
+from rlblocks.recipes.metrics import RunLog, plot_learning_curve
+from rlblocks.recipes.run_dir import RunDir, recipe_name
 
 
 @dataclass

@@ -26,15 +26,10 @@ import torch
 from tqdm import tqdm
 
 from rlblocks.recipes._config import flag, parse_config, registered_env, valid_device
-from rlblocks.recipes.common import (
-    MetricsCSV,
-    RunDir,
-    find_dataset,
-    load_checkpoint,
-    recipe_name,
-    save_checkpoint,
-    seed_everything,
-)
+from rlblocks.recipes.checkpoint import load_checkpoint, save_checkpoint, seed_everything
+from rlblocks.recipes.demo_folders import find_dataset
+from rlblocks.recipes.metrics import MetricsCSV
+from rlblocks.recipes.run_dir import RunDir, recipe_name
 
 #: LeRobot feature -> TorchRL key, written by the recording and read back for training.
 RECORD_KEY_MAP = {"observation.state": "observation", "observation.image": "pixels", "action": "action",

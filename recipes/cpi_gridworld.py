@@ -22,7 +22,9 @@ from rlblocks.envs import gridworld
 from rlblocks.planning import policy_iteration
 from rlblocks.planning.cpi import compare_with_greedy, conservative_policy_iteration
 from rlblocks.recipes._config import flag, parse_config, valid_device
-from rlblocks.recipes.common import RunDir, RunLog, plot_learning_curve, recipe_name, seed_everything
+from rlblocks.recipes.checkpoint import seed_everything
+from rlblocks.recipes.metrics import RunLog, plot_learning_curve
+from rlblocks.recipes.run_dir import RunDir, recipe_name
 
 LAYOUTS = {
     "small": ["S....", ".#.#.", ".#X#.", ".....", "X...G"],

@@ -31,15 +31,10 @@ from rlblocks.recipes._config import (
     valid_backend,
     valid_device,
 )
-from rlblocks.recipes.common import (
-    RunDir,
-    RunLog,
-    ensure_dataset,
-    load_checkpoint,
-    recipe_name,
-    save_checkpoint,
-    seed_everything,
-)
+from rlblocks.recipes.checkpoint import load_checkpoint, save_checkpoint, seed_everything
+from rlblocks.recipes.demo_folders import ensure_dataset
+from rlblocks.recipes.metrics import RunLog
+from rlblocks.recipes.run_dir import RunDir, recipe_name
 
 
 def _betas(text: str) -> str:

@@ -37,7 +37,9 @@ from rlblocks.recipes._config import (
     valid_backend,
     valid_device,
 )
-from rlblocks.recipes.common import MetricsCSV, RunDir, recipe_name, seed_everything
+from rlblocks.recipes.checkpoint import seed_everything
+from rlblocks.recipes.metrics import MetricsCSV
+from rlblocks.recipes.run_dir import RunDir, recipe_name
 
 
 def _counts(text: str) -> str:

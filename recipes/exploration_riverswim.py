@@ -21,7 +21,8 @@ from rlblocks.envs import river_swim
 from rlblocks.planning.optimism import PSRL, UCRL2, EpsilonGreedyQLearning
 from rlblocks.planning.regret import run_episodic
 from rlblocks.recipes._config import flag, parse_config, valid_device
-from rlblocks.recipes.common import RunDir, RunLog, recipe_name
+from rlblocks.recipes.metrics import RunLog
+from rlblocks.recipes.run_dir import RunDir, recipe_name
 
 LABELS = {"psrl": "PSRL", "ucrl2": "UCRL2", "qlearning": "eps-greedy Q-learning"}
 

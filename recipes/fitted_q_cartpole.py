@@ -34,15 +34,9 @@ from rlblocks.recipes._config import (
     valid_backend,
     valid_device,
 )
-from rlblocks.recipes.common import (
-    MetricsCSV,
-    RunDir,
-    load_checkpoint,
-    plot_learning_curve,
-    recipe_name,
-    save_checkpoint,
-    seed_everything,
-)
+from rlblocks.recipes.checkpoint import load_checkpoint, save_checkpoint, seed_everything
+from rlblocks.recipes.metrics import MetricsCSV, plot_learning_curve
+from rlblocks.recipes.run_dir import RunDir, recipe_name
 from rlblocks.recipes.training import evaluate
 
 LOSSES = ("fitted-q", "torchrl-dqn")

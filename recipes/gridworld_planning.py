@@ -18,7 +18,7 @@ from rlblocks.envs import gridworld
 from rlblocks.envs.gridworld_plot import plot_gridworld
 from rlblocks.planning import policy_evaluation, policy_iteration, value_iteration
 from rlblocks.recipes._config import flag, parse_config, valid_device
-from rlblocks.recipes.common import RunDir, recipe_name
+from rlblocks.recipes.run_dir import RunDir, recipe_name
 
 FOUR_ROOMS = [
     "S....#.....",

@@ -22,7 +22,9 @@ import torch
 from tqdm import tqdm
 
 from rlblocks.recipes._config import flag, parse_config
-from rlblocks.recipes.common import RunDir, RunLog, recipe_name, seed_everything
+from rlblocks.recipes.checkpoint import seed_everything
+from rlblocks.recipes.metrics import RunLog
+from rlblocks.recipes.run_dir import RunDir, recipe_name
 
 CLIFF = [".......", ".......", ".......", "SXXXXXG"]
 

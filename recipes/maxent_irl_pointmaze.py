@@ -43,15 +43,10 @@ from tqdm import tqdm
 
 from rlblocks.collectors.build import make_collector
 from rlblocks.recipes._config import BACKEND_HELP, WORKERS_HELP, check_workers, flag, parse_config, valid_backend
-from rlblocks.recipes.common import (
-    MetricsCSV,
-    RunDir,
-    find_dataset,
-    load_checkpoint,
-    recipe_name,
-    save_checkpoint,
-    seed_everything,
-)
+from rlblocks.recipes.checkpoint import load_checkpoint, save_checkpoint, seed_everything
+from rlblocks.recipes.demo_folders import find_dataset
+from rlblocks.recipes.metrics import MetricsCSV
+from rlblocks.recipes.run_dir import RunDir, recipe_name
 
 ENV_ID = "PointMaze_UMaze-v3"
 FLAT_ENV_ID = "rlblocks/PointMazeFlat-v3"  # ENV_ID with the goal env's flat observation, for VectorGymEnv

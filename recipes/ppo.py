@@ -21,8 +21,7 @@ from dataclasses import dataclass
 
 from rlblocks.losses.fused_ppo_update import UPDATES, make_on_policy_update
 from rlblocks.recipes._config import flag
-from rlblocks.recipes.common import make_adam
-from rlblocks.recipes.training import OnPolicyConfig, build_actor_critic, parse_on_policy, train_on_policy
+from rlblocks.recipes.training import OnPolicyConfig, build_actor_critic, make_adam, parse_on_policy, train_on_policy
 
 LOSSES = ("ppo", "torchrl-ppo")
 #: The recipes this file runs: name -> the defaults it changes.

@@ -21,14 +21,9 @@ import torch
 
 from rlblocks.collectors.build import make_collector
 from rlblocks.recipes._config import BACKEND_HELP, WORKERS_HELP, check_workers, flag, parse_config, valid_backend
-from rlblocks.recipes.common import (
-    RunDir,
-    RunLog,
-    load_checkpoint,
-    recipe_name,
-    save_checkpoint,
-    seed_everything,
-)
+from rlblocks.recipes.checkpoint import load_checkpoint, save_checkpoint, seed_everything
+from rlblocks.recipes.metrics import RunLog
+from rlblocks.recipes.run_dir import RunDir, recipe_name
 
 VARIANTS = ("plain", "count")
 

@@ -21,7 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rlblocks.recipes._config import parse_config
-from rlblocks.recipes.common import plot_learning_curve, seed_everything
+from rlblocks.recipes.checkpoint import seed_everything
+from rlblocks.recipes.metrics import plot_learning_curve
 
 
 @dataclass

@@ -14,8 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from rlblocks.recipes.common import make_adam
-from rlblocks.recipes.training import OnPolicyConfig, build_actor_critic, parse_on_policy, train_on_policy
+from rlblocks.recipes.training import OnPolicyConfig, build_actor_critic, make_adam, parse_on_policy, train_on_policy
 
 #: The recipes this file runs: name -> the defaults it changes.
 PRESETS = {

@@ -9,7 +9,7 @@ Each recipe file holds only what is its own (its ``Config`` fields, its loss, it
 ``get_logger``'s csv, tensorboard, wandb, mlflow), its ``Evaluator`` (:func:`evaluate`) and its ``timeit`` (each
 batch's seconds of collection, update and weight sync, logged as ``time/collect``, ``time/update``, ``time/sync``).
 
-Checkpoints stay :func:`rlblocks.recipes.common.save_checkpoint`'s: one file replaced atomically, with the global
+Checkpoints stay :func:`rlblocks.recipes.checkpoint.save_checkpoint`'s: one file replaced atomically, with the global
 RNG states and the CSV row counts, which is what exact ``--resume`` needs (the kill-and-resume test checks it).
 ``torchrl.checkpoint.RunCheckpointer`` writes a rotated folder per save; adopting it would change every run folder's
 layout for no gain in safety (both rename into place), so it is not used.
@@ -39,20 +39,12 @@ from rlblocks.recipes._config import (
     valid_backend,
     valid_device,
 )
-from rlblocks.recipes.common import (
-    LOGGERS,
-    RunDir,
-    RunLog,
-    default_out_dir,
-    load_checkpoint,
-    plot_learning_curve,
-    recipe_name,
-    save_checkpoint,
-    seed_everything,
-)
+from rlblocks.recipes.checkpoint import load_checkpoint, save_checkpoint, seed_everything
+from rlblocks.recipes.metrics import LOGGERS, RunLog, plot_learning_curve
+from rlblocks.recipes.run_dir import RunDir, default_out_dir, recipe_name
 
 __all__ = ["OnPolicyConfig", "build_actor_critic", "check_on_policy", "evaluate", "make_env", "parse_on_policy",
-           "train_on_policy"]
+           "train_on_policy", "make_adam"]
 
 @dataclass
 class OnPolicyConfig:
@@ -111,6 +103,16 @@ def check_on_policy(cfg: OnPolicyConfig) -> None:
     if minibatch is not None and minibatch > cfg.frames_per_batch:
         raise SystemExit(f"--minibatch-size {minibatch} is larger than a batch (--frames-per-batch "
                          f"{cfg.frames_per_batch}): pass --minibatch-size <= {cfg.frames_per_batch}")
+
+
+def make_adam(params, *, lr: float, eps: float = 1e-8) -> torch.optim.Optimizer:
+    """Adam with the fused kernel (one call for all parameters; the per-parameter loop is a third of a small
+    network's update on CPU), falling back to the multi-tensor one where fused is unavailable."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
+    except (RuntimeError, ValueError):
+        return torch.optim.Adam(params, lr=lr, eps=eps, foreach=True)
 
 
 def make_env(name: str, device: str = "cpu", num_envs: int = 1) -> VectorGymEnv:

@@ -20,8 +20,7 @@ from dataclasses import dataclass
 
 from rlblocks.losses.fused_ppo_update import UPDATES, make_on_policy_update
 from rlblocks.recipes._config import flag
-from rlblocks.recipes.common import make_adam
-from rlblocks.recipes.training import OnPolicyConfig, build_actor_critic, parse_on_policy, train_on_policy
+from rlblocks.recipes.training import OnPolicyConfig, build_actor_critic, make_adam, parse_on_policy, train_on_policy
 
 LOSSES = ("trpo", "npg")
 _SB3_CRITIC = {"minibatch_size": 128, "critic_coeff": 1.0, "max_grad_norm": 0.0, "cg_iters": 15}

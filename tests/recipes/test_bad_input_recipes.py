@@ -10,7 +10,7 @@ import torch
 
 from rlblocks.recipes import RECIPES
 from rlblocks.recipes._config import FlagError, parse_config
-from rlblocks.recipes.common import RUN_MARKER, default_out_dir
+from rlblocks.recipes.run_dir import RUN_MARKER, default_out_dir
 
 REACH = Path(__file__).resolve().parents[1] / "data" / "lerobot" / "reach"  # 20 FetchReach episodes
 PG = "rlblocks.recipes.ppo"

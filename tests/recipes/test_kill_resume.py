@@ -19,7 +19,21 @@ ARGS = ["--total-frames", str(FRAMES), "--frames-per-batch", "64", "--minibatch-
 
 
 def _csv(out: Path) -> dict:
-    return {str(p.relative_to(out)): p.read_text() for p in sorted(out.rglob("*.csv"))}
+    """Every CSV log of the run without the wall-clock timings (``time/*``: they differ between any two runs)."""
+    import csv
+    import io
+
+    logs = {}
+    for p in sorted(out.rglob("*.csv")):
+        rel = p.relative_to(out)
+        if "time" in rel.parts[:-1]:  # TorchRL's per-scalar files of time/collect, time/update, time/sync
+            continue
+        rows = list(csv.reader(io.StringIO(p.read_text())))
+        if p.name == "metrics.csv":  # its time/* columns
+            keep = [i for i, name in enumerate(rows[0]) if not name.startswith("time/")]
+            rows = [[r[i] for i in keep] for r in rows]
+        logs[str(rel)] = rows
+    return logs
 
 
 def _assert_same_state(a, b, path=""):
@@ -67,7 +81,7 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
     summary = main([*ARGS, "--out-dir", str(killed), "--resume", "true"], prog="ppo-pendulum")
     assert summary["frames"] == FRAMES
     assert _csv(killed) == _csv(reference) and len(_csv(reference)) >= 3
-    rows = _csv(reference)["ppo/scalars/loss_objective.csv"].splitlines()
-    assert len(rows) == FRAMES // 64 and rows[-1].startswith(f"{FRAMES},")  # one row per batch, no duplicate
+    rows = _csv(reference)["ppo/scalars/loss_objective.csv"]
+    assert len(rows) == FRAMES // 64 and rows[-1][0] == str(FRAMES)  # one row per batch, no duplicate
     _assert_same_state(torch.load(ckpt, weights_only=False),
                        torch.load(reference / "checkpoint.pt", weights_only=False))

@@ -102,7 +102,7 @@ def test_metrics_csv_has_a_header_and_a_row_per_batch_equal_to_the_scalar_logs(t
 
 
 def test_metrics_csv_widens_for_a_new_metric_and_continues_an_existing_file(tmp_path):
-    from rlblocks.recipes.common import MetricsCSV
+    from rlblocks.recipes.metrics import MetricsCSV
 
     path = tmp_path / "log" / "metrics.csv"
     table = MetricsCSV(path)

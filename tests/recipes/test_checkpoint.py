@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from rlblocks.recipes.common import load_checkpoint, plot_learning_curve, save_checkpoint
+from rlblocks.recipes.checkpoint import load_checkpoint, save_checkpoint
+from rlblocks.recipes.metrics import plot_learning_curve
 
 
 def _trained_pair(seed):
