@@ -12,7 +12,7 @@ RECIPES: dict[str, tuple[str, str]] = {
         "Solve a slippery gridworld with value and policy iteration; PNG of the value map with policy arrows.",
     ),
     "reinforce-cartpole": ("rlblocks.recipes.reinforce", "REINFORCE with a learned baseline on CartPole-v1."),
-    "ppo-pendulum": ("rlblocks.recipes.ppo", "PPO (clip) on Pendulum-v1 (the first run: ~2 min on 2 cores); --loss "
+    "ppo-pendulum": ("rlblocks.recipes.ppo", "PPO (clip) on Pendulum-v1 (the first run: ~30 s on 2 cores); --loss "
                      "torchrl-ppo runs TorchRL's ClipPPOLoss instead; --backend process|ray --workers N scales "
                      "collection out."),
     "trpo-pendulum": ("rlblocks.recipes.trpo", "TRPO (CG natural gradient + KL line search) on Pendulum-v1."),
