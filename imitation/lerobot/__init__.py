@@ -14,9 +14,13 @@ Datasets larger than memory, and temporal windows as ``LeRobotDataset(delta_time
                       delta_timestamps={"observation.state": [-0.1, 0.0], "action": [0.0, 0.1, 0.2]})
     batch = rb.sample()  # batch["action"]: [256, 3, A], batch["action_is_pad"]: [256, 3]
 
+A memory-mapped buffer pickles as its cache's file names: DataLoader workers and the env factories of a
+``MultiSyncCollector`` can hold it, and every process maps the same pages.
+
 Image features (lerobot's ``dtype: "image"``: PNG files inside the parquet) read as video features do, decoded on
-sampling to ``float32 [C, H, W]`` in [0, 1]; ``LeRobotWriter(root, fps=..., features={"observation.image":
-{"dtype": "image"}})`` writes them so (default: h264 video).
+sampling to ``float32 [C, H, W]`` in [0, 1] (with ``storage="memmap"`` their PNG files are memory-mapped from the
+cache too); ``LeRobotWriter(root, fps=..., features={"observation.image": {"dtype": "image"}})`` writes them so
+(default: h264 video).
 
 The pieces: ``format`` (format facts and metadata readers), ``stats`` (statistics and :func:`stats_transform`),
 ``images`` (PNG image features), ``read``, ``memmap`` (the memory-mapped cache), ``windows`` (delta_timestamps),

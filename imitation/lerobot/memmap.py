@@ -9,6 +9,11 @@ path, size and mtime, and the load options) differs from the manifest's.
 
 Rows are written with ``os.pwrite`` rather than through the mapping, so building keeps the written pages in the page
 cache and out of the builder's resident memory; sampling maps only the pages it reads.
+
+Byte strings of varying length by row (the PNG files of image features) go to ``blobs/<i>.bin`` back to back, with
+each row's ``start`` and ``length`` (and any other per-row integers given with them) in a tensordict memmap under
+``blobs/index``; :class:`ByteColumn` reads them. Everything in an entry pickles as file names
+(``MemoryMappedTensor`` does; :class:`ByteColumn` too), so worker processes map the same pages instead of copying.
 """
 
 from __future__ import annotations
@@ -18,9 +23,11 @@ import json
 import os
 import shutil
 import uuid
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
+import numpy as np
+import pyarrow as pa
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage
@@ -28,6 +35,8 @@ from torchrl.data import LazyMemmapStorage
 #: The manifest file of a cache entry; bump :data:`CACHE_LAYOUT` when what a cache stores changes.
 MANIFEST = "rlblocks-cache.json"
 CACHE_LAYOUT = 1
+#: The folder of an entry holding its byte columns (see :class:`ByteColumn`).
+BLOBS = "blobs"
 
 
 def default_cache_dir() -> Path:
@@ -80,33 +89,109 @@ def open_storage(entry: Path) -> tuple[LazyMemmapStorage, TensorDictBase]:
     return storage, TensorDict.load_memmap(entry)
 
 
-def build(entry: Path, n: int, chunks: Iterable[tuple[Sequence[int] | slice, TensorDictBase]], manifest: dict,
-          on_built: Callable[[TensorDictBase], dict] | None = None) -> None:
-    """Write ``n`` rows from ``chunks`` (``(rows, frames)`` pairs, rows covering 0..n-1 once) as a cache at ``entry``.
+class ByteColumn:
+    """Byte strings by row from a cache entry, memory-mapped: ``column[row] -> bytes``.
 
-    The entry is built under ``<entry>.tmp-<id>`` and renamed into place; a stale entry at ``entry`` is replaced
-    (moved aside, then removed). On any error the temporary folder is removed and nothing at ``entry`` changes.
-    ``on_built(frames)`` may add fields to the manifest from the finished frames.
+    ``index`` holds each row's ``start`` and ``length`` in the file (and any other per-row integers stored with them)
+    as ``MemoryMappedTensor``s. Pickles as the file's path and those tensors' file names; the file is mapped on the
+    first read in each process.
+    """
+
+    def __init__(self, path: Path, index: TensorDictBase):
+        self.path, self.index = Path(path), index
+        self._data: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, row: int) -> bytes:
+        if self._data is None:
+            size = self.path.stat().st_size
+            self._data = np.memmap(self.path, np.uint8, mode="r") if size else np.zeros(0, np.uint8)
+        start = int(self.index["start"][row])
+        return self._data[start:start + int(self.index["length"][row])].tobytes()
+
+    def __getstate__(self) -> dict:
+        return {"path": self.path, "index": self.index}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["path"], state["index"])
+
+
+def open_blobs(entry: Path) -> dict[str, ByteColumn]:
+    """The byte columns of a cache entry by name (none: an empty dict)."""
+    names = (read_manifest(entry) or {}).get("blobs", [])
+    if not names:
+        return {}
+    index = TensorDict.load_memmap(entry / BLOBS / "index")
+    return {name: ByteColumn(entry / BLOBS / f"{i}.bin", index.get(str(i))) for i, name in enumerate(names)}
+
+
+def build(entry: Path, n: int, chunks: Iterable[tuple], manifest: dict,
+          on_built: Callable[[TensorDictBase], dict] | None = None) -> None:
+    """Write ``n`` rows from ``chunks`` (rows covering 0..n-1 once) as a cache at ``entry``.
+
+    Each chunk is ``(rows, frames)`` or ``(rows, frames, blobs)``: ``blobs`` maps a name to ``{"bytes": a pyarrow
+    binary array, **per-row int64 arrays}`` aligned with ``rows`` (every chunk the same names), stored as
+    :class:`ByteColumn` s (:func:`open_blobs`). The entry is built under ``<entry>.tmp-<id>`` and renamed into place; a
+    stale entry at ``entry`` is replaced (moved aside, then removed). On any error the temporary folder is removed and
+    nothing at ``entry`` changes. ``on_built(frames)`` may add fields to the manifest from the finished frames.
     """
     entry.parent.mkdir(parents=True, exist_ok=True)
     tmp = entry.with_name(f"{entry.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
-        frames, written = None, 0
-        for rows, chunk in chunks:
+        frames, written, names, blob_state = None, 0, [], {}
+        for rows, chunk, *more in chunks:
+            blobs = more[0] if more else {}
             if frames is None:
                 frames = chunk[:1].expand(n).memmap_like(prefix=tmp)
+                names = list(blobs)
+            if sorted(blobs) != sorted(names):
+                raise TypeError(f"chunk byte columns {sorted(blobs)} differ from the first chunk's {sorted(names)}.")
             _write_rows(frames, rows, chunk)
+            if names:
+                _write_blobs(tmp / BLOBS, n, rows, [blobs[name] for name in names], blob_state)
             written += len(chunk)
         if frames is None or written != n:
             raise RuntimeError(f"building {entry}: the chunks held {written} rows, not {n}.")
         (tmp / "storage_metadata.json").write_text(json.dumps({"metadata": {}, "is_pytree": False, "len": n}))
         extra = on_built(frames) if on_built is not None else {}
-        (tmp / MANIFEST).write_text(json.dumps({**manifest, **extra, "layout": CACHE_LAYOUT}, indent=1))
-        del frames
+        (tmp / MANIFEST).write_text(json.dumps({**manifest, **extra, "blobs": names, "layout": CACHE_LAYOUT},
+                                               indent=1))
+        del frames, blob_state
         _swap_in(tmp, entry)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _write_blobs(folder: Path, n: int, rows, blobs: list[dict], state: dict) -> None:
+    """Append each blob's bytes to ``<folder>/<i>.bin`` and write the rows' start, length and integers to the index."""
+    parts = {}
+    for i, blob in enumerate(blobs):
+        data = blob["bytes"]
+        data = data.combine_chunks() if isinstance(data, pa.ChunkedArray) else data
+        if not (pa.types.is_binary(data.type) or pa.types.is_large_binary(data.type)) or data.null_count:
+            raise TypeError(f"byte column {i} is {data.type} with {data.null_count} nulls, not binary without nulls.")
+        wide = np.int64 if pa.types.is_large_binary(data.type) else np.int32
+        offsets = np.frombuffer(data.buffers()[1], wide)[data.offset:data.offset + len(data) + 1].astype(np.int64)
+        path = folder / f"{i}.bin"
+        at = state.get(i, 0)
+        if len(data) and offsets[-1] > offsets[0]:
+            folder.mkdir(exist_ok=True)
+            with open(path, "ab") as fh:
+                fh.write(memoryview(data.buffers()[2])[offsets[0]:offsets[-1]])
+        elif not path.exists():
+            folder.mkdir(exist_ok=True)
+            path.touch()
+        state[i] = at + int(offsets[-1] - offsets[0]) if len(data) else at
+        parts[str(i)] = {"start": torch.from_numpy(at + offsets[:-1] - offsets[0]),
+                         "length": torch.from_numpy(np.diff(offsets)),
+                         **{k: torch.from_numpy(np.array(v, dtype=np.int64)) for k, v in blob.items() if k != "bytes"}}
+    part = TensorDict(parts, batch_size=[len(rows) if not isinstance(rows, slice) else rows.stop - rows.start])
+    if "index" not in state:
+        state["index"] = part[:1].expand(n).memmap_like(prefix=folder / "index")
+    _write_rows(state["index"], rows, part)
 
 
 def _write_rows(frames: TensorDictBase, rows, chunk: TensorDictBase) -> None:
@@ -129,7 +214,7 @@ def _write_rows(frames: TensorDictBase, rows, chunk: TensorDictBase) -> None:
         try:
             for dest, src, count in runs:
                 if raw is not None:
-                    os.pwrite(fd, raw[src:src + count].tobytes(), dest * width)
+                    os.pwrite(fd, raw[src:src + count], dest * width)  # a C-contiguous view: no copy
         finally:
             os.close(fd)
 

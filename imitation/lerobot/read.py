@@ -23,12 +23,15 @@ with the same checks. ``delta_timestamps`` adds temporal windows on sampling
 from __future__ import annotations
 
 import os
+import pickle
 import re
 import struct
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from multiprocessing import context as mp_context
 from pathlib import Path
 
+import cloudpickle
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -59,8 +62,10 @@ from .stats import read_stats, stats_quantile_aggregation
 from .video import VIDEO_REF, LeRobotFrames
 from .windows import LeRobotWindows, delta_indices
 
-#: Rows decoded at a time when building a memory-mapped cache (pieces hold whole episodes, so they can be longer).
+#: Rows decoded at a time when building a memory-mapped cache (pieces hold whole episodes, so they can be longer);
+#: :data:`IMAGE_PIECE_ROWS` when the frames hold image features (their PNG files are read with the piece).
 PIECE_ROWS = 1 << 16
+IMAGE_PIECE_ROWS = 1 << 10
 _TORCH_DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.float16, "int64": torch.int64,
                  "int32": torch.int32, "int16": torch.int16, "int8": torch.int8, "uint8": torch.uint8,
                  "bool": torch.bool}
@@ -100,11 +105,28 @@ class LeRobotMeta:
 
 
 class LeRobotReplayBuffer(TensorDictReplayBuffer):
-    """A :class:`~torchrl.data.TensorDictReplayBuffer` holding a LeRobot dataset, with its metadata in ``.meta``."""
+    """A :class:`~torchrl.data.TensorDictReplayBuffer` holding a LeRobot dataset, with its metadata in ``.meta``.
+
+    A memory-mapped one (``storage="memmap"``) pickles as its cache's file names, so DataLoader and collector
+    workers map the same pages: also when a ``MultiSyncCollector`` env factory holds it (TorchRL cloudpickles the
+    factory while spawning the worker, when its storage would otherwise pickle shared ``mp.Value`` counters that only
+    ``ForkingPickler`` can send); the copy's counters are then its own (the cache is never written).
+    """
 
     def __init__(self, *, meta: LeRobotMeta, **kwargs):
         super().__init__(**kwargs)
         self.meta = meta
+
+    def __reduce_ex__(self, protocol):
+        popen = mp_context.get_spawning_popen()
+        if popen is None or self.meta.cache is None:
+            return super().__reduce_ex__(protocol)
+        mp_context.set_spawning_popen(None)  # this thread's only: pickle as outside a spawn
+        try:
+            data = cloudpickle.dumps(self, protocol)
+        finally:
+            mp_context.set_spawning_popen(popen)
+        return pickle.loads, (data,)
 
 
 #: Where the reader stores image features' row references (``(IMAGE_REF, *key)``), replaced by pixels on sampling.
@@ -119,8 +141,10 @@ class LeRobotImages(Transform):
     image raises :class:`LeRobotFormatError` naming the data file, the feature, the episode and the frame.
 
     Args:
-        images: LeRobot name -> ``{"key", "hwc", "data" (the PNG bytes, by row), "files", "file", "episode",
-            "frame"}`` (the row's data file index into ``files``, its episode and frame), as the reader builds it.
+        images: LeRobot name -> ``{"key", "hwc", "data" (the PNG bytes by row: a pyarrow binary array, or a
+            memory-mapped :class:`~rlblocks.imitation.lerobot.memmap.ByteColumn`), "files", "file", "episode",
+            "frame"}`` (by row: the index of its data file into ``files``, its episode and frame), as the reader
+            builds it.
     """
 
     def __init__(self, images: dict[str, dict]):
@@ -155,13 +179,15 @@ class LeRobotImages(Transform):
         h, w, c = image["hwc"]
         out = np.empty((len(flat), h, w, c), np.uint8)
         for i, row in enumerate(flat):
+            data = image["data"][int(row)]
             try:
-                out[i] = decode_png(image["data"][int(row)].as_py(), image["hwc"])
+                out[i] = decode_png(data.as_py() if isinstance(data, pa.Scalar) else data, image["hwc"])
             except ValueError as err:
+                where = (image["files"][int(image["file"][row])], int(image["episode"][row]), int(image["frame"][row]))
                 raise LeRobotFormatError(
-                    f"{image['files'][image['file'][row]]}: image {name!r} at episode {image['episode'][row]}, frame "
-                    f"{image['frame'][row]}: {err}; the file is corrupt: re-download the dataset or re-record that "
-                    f"episode, or load without it (episodes=[...]) or without {name!r} (exclude=[{name!r}])."
+                    f"{where[0]}: image {name!r} at episode {where[1]}, frame {where[2]}: {err}; the file is corrupt: "
+                    "re-download the dataset or re-record that episode, or load without it (episodes=[...]) or without "
+                    f"{name!r} (exclude=[{name!r}])."
                 ) from err
         pixels = torch.from_numpy(out).permute(0, 3, 1, 2).float().div_(255.0)
         return pixels.reshape(*rows.shape, c, h, w).to(rows.device)
@@ -203,9 +229,10 @@ def load_lerobot(
         revision: hub revision, for a repo id.
         device: where the stored tensors live (``storage="memory"`` only).
         storage: ``"memory"`` (the frames in RAM) or ``"memmap"``: the non-video frames in a memory-mapped TorchRL
-            ``LazyMemmapStorage`` built once from the parquet files (one file in memory at a time) into a cache
-            folder and reused until an input file changes (see :mod:`rlblocks.imitation.lerobot.memmap`); the
-            buffer then equals the in-memory one frame for frame.
+            ``LazyMemmapStorage`` built once from the parquet files (a piece of one file in memory at a time) into a
+            cache folder and reused until an input file changes (see :mod:`rlblocks.imitation.lerobot.memmap`);
+            image features' PNG files are memory-mapped there too. The buffer then equals the in-memory one frame
+            for frame, and pickles as file names (DataLoader and collector workers map the same pages).
         cache_dir: where memmap caches live (default ``$RLBLOCKS_CACHE`` or ``~/.cache/rlblocks``); never the
             dataset folder.
         delta_timestamps: temporal windows, ``{feature: offsets in seconds}`` as ``LeRobotDataset`` takes them:
@@ -255,10 +282,6 @@ def load_lerobot(
     if videos and not isinstance(info.get("video_path"), str):
         raise LeRobotFormatError(f"{info_path}: video features {videos} but video_path is {info.get('video_path')!r}; "
                                  "restore info.json from the original dataset, or load with video=False.")
-    images = [k for k, v in features.items() if v["dtype"] == "image"]
-    if images and storage == "memmap":
-        raise NotImplementedError(f"{info_path}: image features {images} are not kept in the memmap cache yet; load "
-                                  f"with storage='memory', or leave them out with exclude={images}.")
     windows = _window_keys(delta_timestamps, features, info, key_map) if delta_timestamps is not None else {}
     needed = tuple(f"videos/{n}/{c}" for n in videos for c in ("chunk_index", "file_index", "from_timestamp"))
     all_episodes = read_episodes(root, version, needed if version == V30 else ())
@@ -359,7 +382,13 @@ def _memory_frames(meta: LeRobotMeta, groups: dict[Path, list[dict]], reading: d
         _add_video_refs(td, meta, name, timestamp, successor, meta.episodes)
     for name, feature in reading["columns"].items():
         if feature["dtype"] == "image":
-            reading["images"][name] = _add_image_refs(td, table, row_files, name, feature, meta.key_map, successor)
+            files, file_id = np.unique(row_files.astype(str), return_inverse=True)
+            data = _add_image_refs(td, table, row_files, name, feature, meta.key_map, torch.arange(len(table)),
+                                   successor)
+            reading["images"][name] = {"key": _key_tuple(name, meta.key_map), "hwc": image_hwc(feature["shape"]),
+                                       "data": data, "files": files.tolist(), "file": file_id.astype(np.int32),
+                                       "episode": table["episode_index"].to_numpy(),
+                                       "frame": table["frame_index"].to_numpy()}
     return td
 
 
@@ -384,9 +413,15 @@ def _memmap_frames(meta: LeRobotMeta, groups: dict[Path, list[dict]], cache_dir,
         starts = dict(zip((int(e["episode_index"]) for e in meta.episodes),
                           np.cumsum([0, *(int(e["length"]) for e in meta.episodes[:-1])]).tolist(), strict=True))
 
+        images = [name for name, feature in reading["columns"].items() if feature["dtype"] == "image"]
+        image_files: list[str] = []
+
         def chunks():
             for path, eps in _bar(groups.items(), reading["progress"], f"building memmap cache of {root.name}"):
-                for table in _file_pieces(path, eps, reading["columns"], reading["known"], reading["n_tasks"]):
+                if images:
+                    image_files.append(path.relative_to(root).as_posix())
+                for table in _file_pieces(path, eps, reading["columns"], reading["known"], reading["n_tasks"],
+                                          min(PIECE_ROWS, IMAGE_PIECE_ROWS) if images else PIECE_ROWS):
                     if not len(table):
                         continue
                     row_files = np.full(len(table), str(path), dtype=object)
@@ -398,12 +433,20 @@ def _memmap_frames(meta: LeRobotMeta, groups: dict[Path, list[dict]], cache_dir,
                     timestamp = table["timestamp"].to_numpy()
                     for name in reading["videos"]:
                         _add_video_refs(td, meta, name, timestamp, successor, held)
-                    rows = np.concatenate([np.arange(starts[int(e["episode_index"])],
-                                                     starts[int(e["episode_index"])] + int(e["length"])) for e in held])
-                    yield torch.from_numpy(rows), td
+                    rows = torch.from_numpy(np.concatenate([
+                        np.arange(starts[int(e["episode_index"])], starts[int(e["episode_index"])] + int(e["length"]))
+                        for e in held]))
+                    blobs = {}
+                    for name in images:
+                        data = _add_image_refs(td, table, row_files, name, reading["columns"][name], meta.key_map,
+                                               rows, successor)
+                        blobs[name] = {"bytes": data, "file": np.full(len(table), len(image_files) - 1),
+                                       "episode": episode, "frame": table["frame_index"].to_numpy()}
+                    yield rows, td, blobs
 
         def video_list(_frames):
-            return {"video_files": [p.relative_to(root).as_posix() for p in meta.video_files]}
+            return {"video_files": [p.relative_to(root).as_posix() for p in meta.video_files],
+                    "image_files": image_files}
 
         memmap.build(entry, n, chunks(), {"source": str(root.resolve()), "options": options,
                                                   "files": states}, video_list)
@@ -419,6 +462,12 @@ def _memmap_frames(meta: LeRobotMeta, groups: dict[Path, list[dict]], cache_dir,
                                          "the dataset or re-record it, or load without video (video=False).")
     meta.video_files[:] = [root / rel for rel in manifest["video_files"]]
     meta.cache = entry
+    for name, column in memmap.open_blobs(entry).items():
+        feature = reading["columns"][name]
+        reading["images"][name] = {"key": _key_tuple(name, meta.key_map), "hwc": image_hwc(feature["shape"]),
+                                   "data": column, "files": [str(root / rel) for rel in manifest["image_files"]],
+                                   "file": column.index["file"], "episode": column.index["episode"],
+                                   "frame": column.index["frame"]}
     return memmap.open_storage(entry)
 
 
@@ -460,15 +509,15 @@ def _read_file(path: Path, eps: list[dict], columns: dict, known: np.ndarray, n_
     return _check_frames(path, table, eps, known, n_tasks, sort=True)
 
 
-def _file_pieces(path: Path, eps: list[dict], columns: dict, known: np.ndarray, n_tasks: int):
-    """The frames of ``eps`` in one data file as checked tables of whole episodes, about :data:`PIECE_ROWS` rows each.
+def _file_pieces(path: Path, eps: list[dict], columns: dict, known: np.ndarray, n_tasks: int, piece_rows: int):
+    """The frames of ``eps`` in one data file as checked tables of whole episodes, about ``piece_rows`` rows each.
 
-    The file is decoded :data:`PIECE_ROWS` rows at a time (so its decoded size never sits in memory at once) while it is
+    The file is decoded ``piece_rows`` rows at a time (so its decoded size never sits in memory at once) while it is
     stored in (episode, frame) order, as lerobot writes it; a file in another order is read whole and sorted.
     """
     _check_schema(path, eps, columns)
     try:
-        batches = pq.ParquetFile(path).iter_batches(batch_size=PIECE_ROWS, columns=list(columns))
+        batches = pq.ParquetFile(path).iter_batches(batch_size=piece_rows, columns=list(columns))
         pending, seen, last = None, set(), (-1, -1)
         for batch in batches:
             piece = pa.Table.from_batches([batch])
@@ -697,9 +746,15 @@ def _add_video_refs(td: TensorDict, meta: LeRobotMeta, name: str, timestamp: np.
     td.set(("next", VIDEO_REF, *key), ref[successor])
 
 
+def _key_tuple(name: str, key_map: dict) -> tuple:
+    key = feature_to_key(name, key_map)
+    return key if isinstance(key, tuple) else (key,)
+
+
 def _add_image_refs(td: TensorDict, table: pa.Table, row_files: np.ndarray, name: str, feature: dict, key_map: dict,
-                    successor: torch.Tensor) -> dict:
-    """Store row references of an image feature (frames and successors); returns what :class:`LeRobotImages` needs.
+                    rows: torch.Tensor, successor: torch.Tensor) -> pa.Array:
+    """Store the dataset rows ``rows`` of ``table``'s frames as references of an image feature (and their successors,
+    ``successor`` indexing ``table``); returns the PNG bytes of the column.
 
     The PNG headers are checked here (signature, width, height: vectorised); the pixels when a batch decodes them.
     """
@@ -711,14 +766,10 @@ def _add_image_refs(td: TensorDict, table: pa.Table, row_files: np.ndarray, name
                                  f"{why}; the file is corrupt or not written by lerobot: re-download the dataset or "
                                  f"re-record that episode, or load without it (episodes=[...]) or without {name!r} "
                                  f"(exclude=[{name!r}]).")
-    key = feature_to_key(name, key_map)
-    key = key if isinstance(key, tuple) else (key,)
-    rows = torch.arange(len(table))
+    key = _key_tuple(name, key_map)
     td.set((IMAGE_REF, *key), rows)
     td.set(("next", IMAGE_REF, *key), rows[successor])
-    files, file_id = np.unique(row_files.astype(str), return_inverse=True)
-    return {"key": key, "hwc": hwc, "data": data, "files": files.tolist(), "file": file_id.astype(np.int32),
-            "episode": episode, "frame": frame}
+    return data
 
 
 def _mp4_problem(path: Path) -> str | None:

@@ -222,11 +222,8 @@ def test_a_png_of_another_size_is_named_at_load(copy_of, lr):
     assert ("observation", "image") not in td.keys(include_nested=True) and len(td) == 37
 
 
-def test_image_features_refused_where_not_supported(lr):
-    root = lr.data / "image_small"
-    with pytest.raises(NotImplementedError, match=r"image features \['observation\.image'\] are not kept in the "
-                                                  r"memmap cache.*storage='memory'.*exclude=\['observation\.image'\]"):
-        load_lerobot(root, storage="memmap")
+def test_image_windows_refused(lr):
+    root = lr.data / "image_small"  # image features in the memmap cache: tests/imitation/test_lerobot_memmap_images.py
     with pytest.raises(NotImplementedError, match=r"observation\.image'\]: windows of image features are not"):
         load_lerobot(root, delta_timestamps={"observation.image": [0.0]})
 

@@ -180,27 +180,41 @@ def test_backends_agree_with_their_full_decode(pusht, backend):
     torch.testing.assert_close(rb[rows]["observation", "image"], want, rtol=0, atol=0)
 
 
-class _Frames(torch.utils.data.Dataset):
+_FORKED_LOADER = """
+import os, sys, torch
+from rlblocks.imitation.lerobot import load_lerobot
+
+class Frames(torch.utils.data.Dataset):
     def __init__(self, rb):
         self.rb = rb
-
     def __len__(self):
         return len(self.rb)
-
     def __getitem__(self, i):
         return self.rb[i]["observation", "image"], os.getpid()
 
+rb = load_lerobot(sys.argv[1], progress=False)
+order = torch.randperm(len(rb), generator=torch.Generator().manual_seed(0))
+want = rb[order]["observation", "image"]  # decoders are open in the parent now
+assert len(rb.transform[0].cache) == 1
+loader = torch.utils.data.DataLoader(Frames(rb), batch_size=20, sampler=order.tolist(), num_workers=2,
+                                     multiprocessing_context="fork", timeout=120)
+got, pids = zip(*loader, strict=True)
+torch.testing.assert_close(torch.cat(got), want, rtol=0, atol=0)
+assert len(set(torch.cat(pids).tolist()) - {os.getpid()}) == 2  # decoded in the two workers
+print("ok")
+"""
+
 
 def test_dataloader_workers_reopen_their_decoders(pusht):
-    rb = load_lerobot(pusht, progress=False)
-    order = torch.randperm(len(rb), generator=torch.Generator().manual_seed(0))
-    want = rb[order]["observation", "image"]  # decoders are open in the parent now
-    assert len(rb.transform[0].cache) == 1
-    loader = torch.utils.data.DataLoader(_Frames(rb), batch_size=20, sampler=order.tolist(), num_workers=2,
-                                         multiprocessing_context="fork")
-    got, pids = zip(*loader, strict=True)
-    torch.testing.assert_close(torch.cat(got), want, rtol=0, atol=0)
-    assert len(set(torch.cat(pids).tolist()) - {os.getpid()}) == 2  # decoded in the two workers
+    """Forked DataLoader workers reopen the decoders the parent had open and decode the same frames. Run in a fresh
+    interpreter: forking the test process, where earlier tests started pyarrow's and collectors' threads, can
+    deadlock the children (a fork-safety limit of those libraries, not of the decoder cache)."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", _FORKED_LOADER, str(pusht)], capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr[-2000:]
 
 
 @pytest.mark.slow
