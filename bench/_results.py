@@ -1,8 +1,12 @@
-"""Rewrite one benchmark's generated block of bench/RESULTS.md, leaving the rest of the file alone."""
+"""What the benchmarks share: rewriting one benchmark's generated block of bench/RESULTS.md (leaving the rest of the
+file alone), and the ``--device`` flag."""
 
 from __future__ import annotations
 
+import argparse
 import os
+
+import torch
 
 
 def write_block(path: str, *, begin: str, end: str, heading: str, command: str, report: str) -> None:
@@ -19,3 +23,19 @@ def write_block(path: str, *, begin: str, end: str, heading: str, command: str, 
         text = text.rstrip("\n") + f"\n\n{heading}\n\n{block}\n"
     with open(path, "w") as f:
         f.write(text)
+
+
+def parse_device(ap: argparse.ArgumentParser, name: str) -> torch.device:
+    """``--device`` as a torch.device; exits with an error that names the fix for an unknown name, or for CUDA on a
+    machine without a CUDA device."""
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        ap.error(f"--device {name!r} is not a torch device; use cpu or cuda (cuda:0, ...)")
+    if device.type not in ("cpu", "cuda"):
+        ap.error(f"--device {name!r}: this benchmark runs on cpu or cuda only")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        ap.error(f"--device {name}: no CUDA device here (torch.cuda.is_available() is False); run with --device cpu")
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        ap.error(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here; pick a smaller index")
+    return device

@@ -209,22 +209,6 @@ def bench_large_sparse(side: int, args, bw: float) -> list:
     return rows
 
 
-def parse_device(ap: argparse.ArgumentParser, name: str) -> torch.device:
-    """``--device`` as a torch.device; exits with an error that names the fix for an unknown name, or for CUDA on a
-    machine without a CUDA device."""
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        ap.error(f"--device {name!r} is not a torch device; use cpu or cuda (cuda:0, ...)")
-    if device.type not in ("cpu", "cuda"):
-        ap.error(f"--device {name!r}: this benchmark runs on cpu or cuda only")
-    if device.type == "cuda" and not torch.cuda.is_available():
-        ap.error(f"--device {name}: no CUDA device here (torch.cuda.is_available() is False); run with --device cpu")
-    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
-        ap.error(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here; pick a smaller index")
-    return device
-
-
 def fmt(x) -> str:
     if isinstance(x, float):
         return f"{x:.3g}" if abs(x) >= 1e-3 or x == 0 else f"{x:.1e}"
@@ -271,6 +255,9 @@ def main(argv=None) -> str:
     ap.add_argument("--out", help="write the markdown report to this file")
     ap.add_argument("--update-results", help=f"replace the '{HEADING}' section of this markdown file")
     args = ap.parse_args(argv)
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # bench/: the benchmarks' shared helpers
+    from _results import parse_device
+
     args.device = parse_device(ap, args.device)
     warnings.filterwarnings("ignore", category=sps.SparseEfficiencyWarning)  # pymdptoolbox's own checks
     if args.quick:
