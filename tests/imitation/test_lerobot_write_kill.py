@@ -52,6 +52,7 @@ def tree_hash(root, skip_tmp=False) -> dict:
 
 def child(root, mode, pixels, side, fsync=True):
     torch.set_num_threads(1)
+    ready(side).write_text("ready")  # imports done: the parent's clock for the kill starts here
     kwargs = {"overwrite": mode == "overwrite", "resume": mode == "append", "fsync": fsync}
     writer = LeRobotWriter(root, fps=10, **kwargs)
     for i in range(BASE, BASE + N):
@@ -62,6 +63,22 @@ def child(root, mode, pixels, side, fsync=True):
     with open(side, "a") as fh:
         fh.write("finalized\n")
     os._exit(0)
+
+
+def ready(side):
+    return side.with_name(side.name + ".ready")
+
+
+def start_child(ctx, args):
+    """Start ``child(*args)`` in a spawned process and return it once its imports are done (a spawned interpreter
+    takes seconds to import torch; the kill moments are drawn over the writing, not the imports)."""
+    proc = ctx.Process(target=child, args=args)
+    proc.start()
+    deadline = time.monotonic() + 120
+    while not ready(args[3]).exists():
+        assert proc.is_alive() and time.monotonic() < deadline, "the writer child did not start"
+        time.sleep(0.01)
+    return proc
 
 
 def frames(root, episodes=None):
@@ -78,12 +95,12 @@ def assert_holds(root, ref, count):
         torch.testing.assert_close(full["observation", "image"], want_full["observation", "image"], atol=0, rtol=0)
 
 
-# Python >= 3.12 warns that fork() in a process with threads may deadlock; the child only writes files
-@pytest.mark.filterwarnings("ignore:.*fork.*:DeprecationWarning")
+# spawn, not fork: forking this process after earlier tests started pyarrow's or collectors' threads could leave
+# the child holding a lock no thread will release (the test hung in a full slow-suite run)
 @pytest.mark.slow
 def test_sigkill_at_random_moments(tmp_path):
     rng = np.random.default_rng(1234)
-    ctx = multiprocessing.get_context("fork")
+    ctx = multiprocessing.get_context("spawn")
     runs = [(mode, pixels) for pixels in (False, True) for mode in ("fresh", "overwrite", "append")]
     refs, bases, durations = {}, {}, {}
     for mode, pixels in runs:  # the references, and one child that is not killed (its duration sets the delays)
@@ -95,9 +112,8 @@ def test_sigkill_at_random_moments(tmp_path):
         root.parent.mkdir(exist_ok=True)
         if mode != "fresh":
             shutil.copytree(bases[key], root)
+        proc = start_child(ctx, (root, mode, pixels, side))
         start = time.perf_counter()
-        proc = ctx.Process(target=child, args=(root, mode, pixels, side))
-        proc.start()
         proc.join(120)
         durations[key] = time.perf_counter() - start
         assert proc.exitcode == 0 and side.read_text().split()[-1] == "finalized"
@@ -111,8 +127,7 @@ def test_sigkill_at_random_moments(tmp_path):
         if mode != "fresh":
             shutil.copytree(bases[key], root)
         before = tree_hash(root) if root.exists() else {}
-        proc = ctx.Process(target=child, args=(root, mode, pixels, side, run % 4 < 2))  # a kill needs no fsync
-        proc.start()
+        proc = start_child(ctx, (root, mode, pixels, side, run % 4 < 2))  # a kill needs no fsync
         time.sleep(rng.uniform(0, 1.2 * durations[key]))
         os.kill(proc.pid, signal.SIGKILL)
         proc.join(60)
