@@ -17,9 +17,9 @@ from torchrl.objectives.ppo import _check_advantage_broadcast
 from ._base import PolicyGradientLossBase
 from ._shapes import sum_to_batch
 from .functional import kl_divergence, standardize
-from .natural_gradient import ParameterSnapshot, natural_gradient_direction
+from .natural_gradient import ParameterSnapshot, conjugate_gradient, natural_gradient_direction
 
-__all__ = ["NaturalGradientProblem", "TrustRegionLoss"]
+__all__ = ["GaussianMLPProblem", "NaturalGradientProblem", "TrustRegionLoss"]
 
 
 def _heads(dist) -> list[tuple[object, D.Distribution]]:
@@ -136,9 +136,15 @@ class TrustRegionLoss(PolicyGradientLossBase):
                 out["explained_variance"] = explained
         return out
 
+    #: Take the step of a diagonal-Gaussian MLP actor on plain tensors (:class:`GaussianMLPProblem`: the same step
+    #: up to float rounding, about twice as fast on CPU); False: always the general :class:`NaturalGradientProblem`.
+    gaussian_fast_path = True
+
     def step(self, tensordict: TensorDictBase) -> TensorDict:
         """One update of the actor's parameters, in place; returns the diagnostics."""
-        prob = NaturalGradientProblem(self, tensordict.clone(False), self.kl_samples)
+        prob = GaussianMLPProblem.build(self, tensordict) if self.gaussian_fast_path else None
+        if prob is None:
+            prob = NaturalGradientProblem(self, tensordict.clone(False), self.kl_samples)
         surrogate0, g, s, shs, cg = prob.direction()
         nan = torch.full((), float("nan"), dtype=g.dtype, device=g.device)
         metrics, accepted = self.take_step(prob, surrogate0, g, s, shs)
@@ -235,3 +241,159 @@ class NaturalGradientProblem:
         """Move to ``theta_0 + step`` and return ``(L(theta), mean KL)`` there."""
         self.snapshot.move(step)
         return self.surrogate(), self.mean_kl()
+
+
+class GaussianMLPProblem:
+    """:class:`NaturalGradientProblem` for the recipes' actor, on plain tensors: an MLP (``Linear`` layers with
+    ``Tanh`` or ``ReLU``) and ``AddStateIndependentNormalScale`` (``exp``) under ``IndependentNormal``.
+
+    The same closures without TensorDicts, ``torch.distributions`` or autograd: one forward at ``theta_0`` (kept for
+    the old policy, the gradient and every Fisher product), the surrogate's gradient by hand, and ``F v`` in closed
+    form. For a Gaussian ``N(mu_theta(s), diag(sigma^2))`` both KLs have the Hessian
+    ``F = mean_s J_mu(s)^T diag(1 / sigma^2) J_mu(s) + diag(2)`` (log-std block) at ``theta_0``, so ``F v`` is one
+    forward-mode pass of the MLP (``J_mu v``) and one backward pass; with ``kl_action_reduction="mean"`` it is
+    divided by the action dimensions. Equal to the double-backward product up to float rounding. :meth:`build`
+    returns None where the loss, actor or data are not of this kind (the caller takes the general problem).
+    """
+
+    def __init__(self, loss: TrustRegionLoss, mlp, obs: torch.Tensor, action: torch.Tensor,
+                 old_log_prob: torch.Tensor, advantage: torch.Tensor) -> None:
+        self.loss, self.mlp, self.obs, self.action = loss, mlp, obs, action
+        self.old_log_prob, self.advantage = old_log_prob, advantage
+        self.log_std = mlp.tail.state_independent_scale
+        self.scale_lb = float(mlp.tail.scale_lb)
+        self.params = [*mlp.parameters(), self.log_std]
+        self.snapshot = ParameterSnapshot(self.params)
+        self.n, self.dims = obs.shape[0], action.shape[-1]
+        self.kl_weight = 1.0 / self.dims if loss.kl_action_reduction == "mean" else 1.0
+        self.flat = torch.zeros(sum(p.numel() for p in self.params), dtype=obs.dtype, device=obs.device)
+        with torch.no_grad():
+            self.loc0, self.inputs0 = mlp.forward(obs)
+            self.std0 = self.log_std.exp()
+            self.scale0 = self.std0.clamp_min(self.scale_lb)
+
+    @classmethod
+    def build(cls, loss: TrustRegionLoss, td: TensorDictBase) -> GaussianMLPProblem | None:
+        """The problem of ``td`` for ``loss``, or None where this fast path does not apply."""
+        from tensordict.nn import AddStateIndependentNormalScale
+
+        from rlblocks.modules.gaussian_sampler import GaussianSampler, MLPLayers
+
+        k = loss.tensor_keys
+        if loss.functional or loss.delay_actor or loss.max_importance_ratio is not None or (
+            loss.reduction not in (None, "mean") or "_log_weight" in loss._overridden
+            or "_get_cur_log_prob" in loss._overridden or "_reduce_loss" in loss._overridden
+            or isinstance(k.sample_log_prob, list) or isinstance(k.action, list) or td.batch_dims < 1
+        ):  # fmt: skip
+            return None
+        try:
+            sampler = GaussianSampler(loss.actor_network)
+            mlp = MLPLayers(sampler.params_module.module, "actor", tail=(AddStateIndependentNormalScale,))
+        except TypeError:
+            return None
+        if sampler.mlp is None or mlp.tail is None or len(sampler.in_keys) != 1:
+            return None
+        params = [*mlp.parameters(), mlp.tail.state_independent_scale]
+        if [id(p) for p in loss._actor_parameters()] != [id(p) for p in params] or loss._has_loss_mask(td):
+            return None
+        loss._require(td, "sample_log_prob", "build the actor with return_log_prob=True")
+        loss._require(td, "action", "the behaviour action must be stored with the data")
+        with torch.no_grad():
+            advantage = loss._advantage(td)
+        obs, action = td.get(sampler.in_keys[0]), td.get(k.action)
+        old_log_prob = td.get(k.sample_log_prob)
+        batch = tuple(td.batch_size)
+        n = math.prod(batch)
+        if not (isinstance(obs, torch.Tensor) and isinstance(action, torch.Tensor)
+                and isinstance(old_log_prob, torch.Tensor)) or n < 1:
+            return None
+        d = mlp.tail.state_independent_scale.shape[-1]
+        if (tuple(advantage.shape) != (*batch, 1) or tuple(action.shape) != (*batch, d)
+                or tuple(old_log_prob.shape) not in (batch, (*batch, 1)) or tuple(obs.shape[:-1]) != batch
+                or mlp.tail.state_independent_scale.dim() != 1 or obs.dtype != params[0].dtype):
+            return None
+        if old_log_prob.requires_grad:
+            raise RuntimeError(f"tensordict stored {k.sample_log_prob} requires grad.")
+        advantage = advantage.detach().reshape(n, 1)
+        if loss.normalize_advantage and advantage.numel() > 1:
+            advantage = standardize(advantage)
+        return cls(loss, mlp, obs.detach().reshape(n, -1), action.detach().reshape(n, d),
+                   old_log_prob.detach().reshape(n), advantage.reshape(n))
+
+    def _grad_views(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        views, offset = [], 0
+        for p in self.params:
+            views.append(flat[offset : offset + p.numel()].view_as(p))
+            offset += p.numel()
+        return views
+
+    def _log_prob(self, loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+        """``IndependentNormal(loc, scale).log_prob(action)`` (``torch.distributions.Normal``'s formula)."""
+        lp = -((self.action - loc) ** 2) / (2 * scale**2) - scale.log() - math.log(math.sqrt(2 * math.pi))
+        return lp.sum(-1)
+
+    def _mean_kl(self, loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+        """The mean KL of the loss's direction and reduction (``torch.distributions``' Normal-Normal formula)."""
+        p_loc, p_scale, q_loc, q_scale = self.loc0, self.scale0, loc, scale
+        if self.loss.kl_direction == "new_old":
+            p_loc, p_scale, q_loc, q_scale = loc, scale, self.loc0, self.scale0
+        var_ratio = (p_scale / q_scale).pow(2)
+        t1 = ((p_loc - q_loc) / q_scale).pow(2)
+        kl = 0.5 * (var_ratio + t1 - 1 - var_ratio.log())
+        return kl.sum(-1).mean() * self.kl_weight
+
+    @torch.no_grad()
+    def direction(self):
+        """``(L(theta_0), g, s, s^T F s, cg)``, as
+        :func:`~rlblocks.losses.natural_gradient.natural_gradient_direction` returns them."""
+        loc, scale, std = self.loc0, self.scale0, self.std0
+        ratio = (self._log_prob(loc, scale) - self.old_log_prob).exp()
+        value = (ratio * self.advantage).mean()
+        g = torch.zeros_like(self.flat)
+        views = self._grad_views(g)
+        d_lp = ratio * self.advantage / self.n  # d L / d log pi(a_i | s_i)
+        z = (self.action - loc) / scale  # d log pi / d loc = z / scale, d log pi / d scale = (z^2 - 1) / scale
+        self.mlp.backward(d_lp.unsqueeze(-1) * z / scale, self.inputs0, views[:-1])
+        d_scale = (d_lp @ z.square() - d_lp.sum()) / scale
+        torch.mul(d_scale * std, std >= self.scale_lb, out=views[-1])
+        if not bool(torch.isfinite(g).all()):
+            return value, g, torch.full_like(g, float("nan")), g.new_tensor(float("nan")), None
+        loss = self.loss
+        cg = conjugate_gradient(self.fisher_vector_product, g, damping=loss.damping, max_iters=loss.cg_iters,
+                                residual_tol=loss.cg_residual_tol)
+        return value, g, cg.solution, cg.solution.dot(self.fisher_vector_product(cg.solution)), cg
+
+    @torch.no_grad()
+    def fisher_vector_product(self, v: torch.Tensor) -> torch.Tensor:
+        """``F v`` at ``theta_0`` (flat vectors in the parameters' order)."""
+        if v.shape != self.flat.shape:
+            raise ValueError(f"v must be a flat vector of {self.flat.numel()} elements (the parameter count); got "
+                             f"{tuple(v.shape)}")
+        dv = self._grad_views(v)
+        linears, inputs = self.mlp.linears, self.inputs0
+        last = len(linears) - 1
+        dh = None
+        for i, m in enumerate(linears):  # forward mode: d loc = J_mu v
+            dz = torch.addmm(dv[2 * i + 1], inputs[i], dv[2 * i].t())
+            if dh is not None:
+                dz.addmm_(dh, m.weight.t())
+            if i < last:
+                if self.mlp.activation == "tanh":
+                    dh = torch.ops.aten.tanh_backward(dz, inputs[i + 1])
+                else:
+                    dh = torch.ops.aten.threshold_backward(dz, inputs[i + 1], 0)
+        out = torch.empty_like(v)
+        views = self._grad_views(out)
+        w = self.kl_weight
+        self.mlp.backward(dz * (w / self.n / self.scale0.square()), inputs, views[:-1])
+        torch.mul(dv[-1] * (2.0 * w), self.std0 >= self.scale_lb, out=views[-1])
+        return out
+
+    @torch.no_grad()
+    def evaluate(self, step: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Move to ``theta_0 + step`` and return ``(L(theta), mean KL)`` there."""
+        self.snapshot.move(step)
+        loc = self.mlp.forward(self.obs)[0]
+        scale = self.log_std.exp().clamp_min(self.scale_lb)
+        surrogate = ((self._log_prob(loc, scale) - self.old_log_prob).exp() * self.advantage).mean()
+        return surrogate, self._mean_kl(loc, scale)

@@ -5,8 +5,9 @@ Top to bottom: the flags (:class:`Config`: the on-policy flags of :mod:`rlblocks
 region's), a seeded env and MLP actor-critic (stable-baselines3's set-up), the loss
 (:class:`rlblocks.losses.TRPOLoss`: a conjugate-gradient natural direction and a KL line search; ``--loss npg``:
 :class:`rlblocks.losses.NPGLoss`, the normalised natural step) with TorchRL's GAE, the update
-(:class:`rlblocks.losses.OnPolicyUpdate`: one trust-region actor step per batch, then ``--epochs`` passes of critic
-minibatches with Adam; ``--update auto``, the default, takes those critic steps with
+(:class:`rlblocks.losses.OnPolicyUpdate`: one trust-region actor step per batch, on plain tensors for this MLP
+Gaussian actor (:class:`rlblocks.losses.trust_region.GaussianMLPProblem`: closed-form Fisher-vector products), then
+``--epochs`` passes of critic minibatches with Adam; ``--update auto``, the default, takes those critic steps with
 :class:`rlblocks.losses.fused_ppo_update.FusedPPOUpdate`: the same steps on plain tensors), and the shared loop
 (:func:`rlblocks.recipes.training.train_on_policy`). The presets use sb3-contrib TRPO's critic set-up (10 epochs of
 128-sample MSE steps, no gradient clipping, 15 CG iterations).
