@@ -27,6 +27,10 @@ its own venv (``--lerobot-python``; lerobot 0.4.4 --no-deps beside torch 2.14, s
 offline (``HF_HUB_OFFLINE=1``). ``--memory-max`` (default 10^6) skips the in-memory load above that many frames
 (10^7 x 56 floats, next observation included, is ~5 GB of tensors plus the arrow table while reading).
 
+``--baseline DIR`` adds the loads of another rlblocks (``DIR/rlblocks``: e.g. an earlier commit unpacked with ``git
+archive``) to the same interleaved rounds, so before/after come from one run. Single-frame and video rates are also
+given by each process's CPU time (steadier than the wall clock on a shared machine).
+
     .venv/bin/python bench/lerobot_io.py                          # all four datasets
     .venv/bin/python bench/lerobot_io.py --sizes 100000 --video-frames 4000 --scratch /tmp/lrio-small  # smoke run
 """
@@ -76,16 +80,17 @@ if not video:
         rb.sample()
     out["sample_fps"] = n_batches * 256 / (time.perf_counter() - t)
 rb[0]
-t = time.perf_counter()
+t, c = time.perf_counter(), time.process_time()
 for i in rng.integers(0, len(rb), n_single):
     rb[int(i)]
-out["single_fps"] = n_single / (time.perf_counter() - t)
+out["single_fps"], out["single_cpu_fps"] = n_single / (time.perf_counter() - t), n_single / (time.process_time() - c)
 if video:
     rb.sample(32)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     for _ in range(n_video):
         rb.sample(32)
-    out["video32_fps"] = n_video * 32 / (time.perf_counter() - t)
+    out["video32_fps"], out["video32_cpu_fps"] = n_video * 32 / (time.perf_counter() - t), \
+        n_video * 32 / (time.process_time() - c)
 end = status()
 out.update(peak_load=loaded["VmHWM"] - base["VmHWM"], peak_end=end["VmHWM"] - base["VmHWM"],
            anon_end=end["RssAnon"] - base["RssAnon"], base=base["VmHWM"])
@@ -113,16 +118,17 @@ if not video:
         next(loader)
     out["sample_fps"] = n_batches * 256 / (time.perf_counter() - t)
 ds[0]
-t = time.perf_counter()
+t, c = time.perf_counter(), time.process_time()
 for i in rng.integers(0, len(ds), n_single):
     ds[int(i)]
-out["single_fps"] = n_single / (time.perf_counter() - t)
+out["single_fps"], out["single_cpu_fps"] = n_single / (time.perf_counter() - t), n_single / (time.process_time() - c)
 if video:
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     for _ in range(n_video):
         for i in rng.integers(0, len(ds), 32):
             ds[int(i)]
-    out["video32_fps"] = n_video * 32 / (time.perf_counter() - t)
+    out["video32_fps"], out["video32_cpu_fps"] = n_video * 32 / (time.perf_counter() - t), \
+        n_video * 32 / (time.process_time() - c)
 end = status()
 out.update(peak_load=loaded["VmHWM"] - base["VmHWM"], peak_end=end["VmHWM"] - base["VmHWM"],
            anon_end=end["RssAnon"] - base["RssAnon"], base=base["VmHWM"])
@@ -193,6 +199,7 @@ def measure(root: Path, scratch: Path, video: bool, args) -> dict[str, list[dict
     counts = [str(args.batches), str(args.single), str(args.video_batches)]
     cache, flag = scratch / "memmap-cache", "1" if video else "0"
     ours = [sys.executable, "-c", OURS_SIDE, str(root), str(cache)]
+    before_env = {**env, "PYTHONPATH": args.baseline} if args.baseline else None
     lerobot = [args.lerobot_python, "-c", LEROBOT_SIDE, str(root), flag, *counts]
     frames = json.loads((root / "bench-spec.json").read_text())["frames"]
     with_lerobot = Path(args.lerobot_python).exists() and frames <= args.lerobot_max
@@ -203,14 +210,17 @@ def measure(root: Path, scratch: Path, video: bool, args) -> dict[str, list[dict
         shutil.rmtree(scratch / "hf-datasets-cache", ignore_errors=True)
         rows["lerobot 0.4.4, first"] = [run_side(lerobot, env)]
     for _ in range(args.rounds):
-        if frames <= args.memory_max:
-            rows.setdefault("rlblocks memory", []).append(run_side([*ours, "memory", flag, *counts], env))
-        rows.setdefault("rlblocks memmap, reuse", []).append(run_side([*ours, "memmap", flag, *counts], env))
+        for label, side_env in (("rlblocks", env), ("rlblocks baseline", before_env)):
+            if side_env is None:
+                continue
+            if frames <= args.memory_max:
+                rows.setdefault(f"{label} memory", []).append(run_side([*ours, "memory", flag, *counts], side_env))
+            rows.setdefault(f"{label} memmap, reuse", []).append(run_side([*ours, "memmap", flag, *counts], side_env))
         if with_lerobot:
             rows.setdefault("lerobot 0.4.4, reuse", []).append(run_side(lerobot, env))
     shutil.rmtree(scratch / "hf-datasets-cache", ignore_errors=True)
-    order = ("rlblocks memory", "rlblocks memmap, first", "rlblocks memmap, reuse", "lerobot 0.4.4, first",
-             "lerobot 0.4.4, reuse")
+    order = ("rlblocks memory", "rlblocks memmap, first", "rlblocks memmap, reuse", "rlblocks baseline memory",
+             "rlblocks baseline memmap, reuse", "lerobot 0.4.4, first", "lerobot 0.4.4, reuse")
     return {k: rows[k] for k in order if k in rows}
 
 
@@ -232,15 +242,16 @@ def _median(runs: list[dict]) -> dict:
 
 def table(results: dict[str, dict[str, list[dict]]]) -> str:
     head = ("| dataset | loader | load s | peak RSS MiB: load / end (private at end) | frames/s: random 256-batches | "
-            "single `[i]` | video batch of 32 |")
-    lines = [head, "|---|---|---|---|---|---|---|"]
+            "single `[i]` | video batch of 32 | single (CPU) | video 32 (CPU) |")
+    lines = [head, "|---|---|---|---|---|---|---|---|---|"]
     for name, rows in results.items():
         for loader, runs in rows.items():
             r = _median(runs)
             if "error" in r:
-                lines.append(f"| {name} | {loader} | failed: {r['error']} | | | | |")
+                lines.append(f"| {name} | {loader} | failed: {r['error']} | | | | | | |")
                 continue
-            cells = [f"{r[key]:,.0f}" if key in r else "" for key in ("sample_fps", "single_fps", "video32_fps")]
+            cells = [f"{r[key]:,.0f}" if key in r else "" for key in ("sample_fps", "single_fps", "video32_fps",
+                                                                       "single_cpu_fps", "video32_cpu_fps")]
             lines.append(f"| {name} | {loader} | {r['load_s']:.2f} | {r['peak_load']:,.0f} / {r['peak_end']:,.0f} "
                          f"({r['anon_end']:,.0f}) | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -253,13 +264,15 @@ def ratios(results: dict[str, dict[str, list[dict]]]) -> str:
         peer = rows.get("lerobot 0.4.4, reuse", [])
         if not peer or any("error" in r for r in peer):
             continue
-        for loader in ("rlblocks memory", "rlblocks memmap, reuse"):
+        for loader in ("rlblocks memory", "rlblocks memmap, reuse", "rlblocks baseline memory",
+                       "rlblocks baseline memmap, reuse"):
             runs = rows.get(loader, [])
             if len(runs) != len(peer) or any("error" in r for r in runs):
                 continue
             parts = []
             for key, what in (("load_s", "load time"), ("sample_fps", "random batches"), ("single_fps", "single"),
-                              ("video32_fps", "video32")):
+                              ("video32_fps", "video32"), ("single_cpu_fps", "single (CPU)"),
+                              ("video32_cpu_fps", "video32 (CPU)")):
                 if key in runs[0] and key in peer[0]:
                     per = [a[key] / b[key] for a, b in zip(runs, peer, strict=True)]
                     parts.append(f"{what} {statistics.median(per):.2f}x [{min(per):.2f}-{max(per):.2f}]")
@@ -279,6 +292,8 @@ def main():
     parser.add_argument("--single", type=int, default=300, help="single-frame accesses timed")
     parser.add_argument("--video-batches", type=int, default=15, help="video 32-batches timed")
     parser.add_argument("--lerobot-python", default="/tmp/lerobot-venv/bin/python")
+    parser.add_argument("--baseline", help="a folder holding another rlblocks package (rlblocks/, e.g. an earlier "
+                        "commit unpacked with git archive): its loads run too (PYTHONPATH), in the same rounds")
     parser.add_argument("--rewrite", action="store_true", help="replace a scratch dataset that differs")
     parser.add_argument("--drop", action="store_true", help="delete each dataset once measured (disk)")
     parser.add_argument("--out", type=Path, help="also write the markdown report here (and the raw numbers beside it, "

@@ -1,6 +1,7 @@
 """Video frames of a LeRobot dataset: rlblocks' ``load_lerobot`` vs lerobot's ``LeRobotDataset`` vs raw PyAV.
 
-Same files, same run, rounds interleaved (ours, lerobot, raw PyAV, ...), one thread each; the median round is reported:
+Same files, same run, rounds interleaved (ours, lerobot, raw PyAV, ...), each side in a fresh one-thread subprocess
+(raw PyAV in this process); the median round is reported:
 
 - single: ``rb[i]`` / ``ds[i]`` at random i (ours decodes the frame and its successor ``("next", key)``);
 - batch32: random batches of 32 (ours ``rb.sample()``; lerobot has no batch access: 32 ``ds[i]``, as a
@@ -11,8 +12,10 @@ Same files, same run, rounds interleaved (ours, lerobot, raw PyAV, ...), one thr
 
 lerobot cannot be installed beside torch 2.14: its side runs in another venv (``--lerobot-python``, holding
 lerobot 0.4.4 --no-deps, its dataset packages and torchcodec; see /work/shared/DESIGN.md) in a subprocess.
+``--baseline DIR`` adds rows for another rlblocks (``DIR/rlblocks``, e.g. an earlier commit unpacked with
+``git archive``), run in a subprocess with ``PYTHONPATH=DIR`` in the same interleaved rounds: before/after in one run.
 
-    .venv/bin/python bench/lerobot_video.py [--dataset tests/data/lerobot/pusht_video] [--rounds 3]
+    .venv/bin/python bench/lerobot_video.py [--dataset tests/data/lerobot/pusht_video] [--rounds 3] [--baseline DIR]
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import json
 import os
 import statistics
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -40,44 +44,64 @@ root, n_single, n_batches, backend = sys.argv[1], int(sys.argv[2]), int(sys.argv
 ds = LeRobotDataset("local/bench", root=root, video_backend=backend)
 rng = np.random.default_rng(0)
 ds[0]
-t = time.perf_counter()
-for i in rng.integers(0, len(ds), n_single):
-    ds[int(i)]
-single = n_single / (time.perf_counter() - t)
-t = time.perf_counter()
-for _ in range(n_batches):
-    for i in rng.integers(0, len(ds), 32):
-        ds[int(i)]
-print(json.dumps({"single": single, "batch32": n_batches * 32 / (time.perf_counter() - t)}))
+out = {}
+def timed(name, n, fn):
+    w, c = time.perf_counter(), time.process_time()
+    fn()
+    out[name], out[name + "_cpu"] = n / (time.perf_counter() - w), n / (time.process_time() - c)
+timed("single", n_single, lambda: [ds[int(i)] for i in rng.integers(0, len(ds), n_single)])
+timed("batch32", n_batches * 32, lambda: [[ds[int(i)] for i in rng.integers(0, len(ds), 32)] for _ in range(n_batches)])
+print(json.dumps(out))
 """
 
 
-def ours(root: Path, backend: str, n_single: int, n_batches: int) -> dict:
-    rb = load_lerobot(root, batch_size=32, video_backend=backend, progress=False)
+def _timed(out: dict, name: str, n: int, fn) -> None:
+    """``out[name]``: ``n / seconds`` of ``fn()`` by the wall clock; ``out[name + "_cpu"]``: by this process's CPU time
+    (all its threads: steadier than the wall clock on a loaded machine)."""
+    w, c = time.perf_counter(), time.process_time()
+    fn()
+    out[name], out[name + "_cpu"] = n / (time.perf_counter() - w), n / (time.process_time() - c)
+
+
+def ours(root: Path, backend: str, n_single: int, n_batches: int, storage: str = "memory",
+         cache_dir: str | None = None) -> dict:
+    rb = load_lerobot(root, batch_size=32, video_backend=backend, progress=False, storage=storage, cache_dir=cache_dir)
     rng = np.random.default_rng(0)
     rb[0]
-    t = time.perf_counter()
-    for i in rng.integers(0, len(rb), n_single):
-        rb[int(i)]
-    single = n_single / (time.perf_counter() - t)
-    t = time.perf_counter()
-    for _ in range(n_batches):
-        rb.sample()
-    batch = n_batches * 32 / (time.perf_counter() - t)
-    t = time.perf_counter()
-    for i in range(0, len(rb), 32):
-        rb[i:i + 32]
-    return {"single": single, "batch32": batch, "sequential": len(rb) / (time.perf_counter() - t)}
+    out: dict = {}
+    _timed(out, "single", n_single, lambda: [rb[int(i)] for i in rng.integers(0, len(rb), n_single)])
+    _timed(out, "batch32", n_batches * 32, lambda: [rb.sample() for _ in range(n_batches)])
+    _timed(out, "sequential", len(rb), lambda: [rb[i:i + 32] for i in range(0, len(rb), 32)])
+    return out
+
+
+def ours_in(baseline: str | None, root: Path, backend: str, n_single: int, n_batches: int, storage: str,
+            cache_dir: str) -> dict:
+    """:func:`ours` in a fresh one-thread subprocess; importing the rlblocks under ``baseline`` (``PYTHONPATH``) when
+    given, else this one."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    if baseline:
+        env["PYTHONPATH"] = baseline
+    code = ("import json, sys, torch; sys.path.insert(0, sys.argv[1]); torch.set_num_threads(1); "
+            "from lerobot_video import ours; print(json.dumps(ours(*sys.argv[2:4], int(sys.argv[4]), "
+            "int(sys.argv[5]), *sys.argv[6:8])))")
+    out = subprocess.run([sys.executable, "-c", code, str(Path(__file__).parent), str(root), backend, str(n_single),
+                          str(n_batches), storage, cache_dir], capture_output=True, text=True, env=env, check=False,
+                         cwd="/")
+    if out.returncode:
+        raise RuntimeError(f"baseline side failed:\n{out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def raw_pyav(files: list[Path]) -> dict:
-    """Decode every frame to ``uint8`` RGB, the faster of PyAV's default ``to_ndarray`` and a 1-thread reformatter."""
+    """Decode every frame to ``uint8`` RGB, the faster of PyAV's default ``to_ndarray`` and a 1-thread reformatter
+    (each by the wall clock and by CPU time)."""
     import av
     from av.video.reformatter import VideoReformatter
 
-    rates = []
+    runs = []
     for one_thread in (False, True):
-        n, t = 0, time.perf_counter()
+        n, t, c = 0, time.perf_counter(), time.process_time()
         for path in files:
             with av.open(str(path)) as container:
                 scaler = VideoReformatter()
@@ -87,8 +111,8 @@ def raw_pyav(files: list[Path]) -> dict:
                     else:
                         frame.to_ndarray(format="rgb24")
                     n += 1
-        rates.append(n / (time.perf_counter() - t))
-    return {"sequential": max(rates)}
+        runs.append((n / (time.perf_counter() - t), n / (time.process_time() - c)))
+    return {"sequential": max(r[0] for r in runs), "sequential_cpu": max(r[1] for r in runs)}
 
 
 def lerobot(python: str, root: Path, n_single: int, n_batches: int, backend: str) -> dict:
@@ -107,24 +131,27 @@ def main():
     parser.add_argument("--n-single", type=int, default=300)
     parser.add_argument("--n-batches", type=int, default=15)
     parser.add_argument("--lerobot-python", default="/tmp/lerobot-venv/bin/python")
+    parser.add_argument("--baseline", help="a folder holding another rlblocks package (rlblocks/): its rows too")
     parser.add_argument("--lerobot-backend", default="torchcodec", help="lerobot 0.4.4's pyav path needs "
                         "torchvision's removed VideoReader, so torchcodec is the one that runs")
+    parser.add_argument("--storages", nargs="+", default=["memory", "memmap"], choices=["memory", "memmap"])
+    parser.add_argument("--backends", nargs="+", default=["pyav", "torchcodec"], choices=["pyav", "torchcodec"])
+    parser.add_argument("--cache-dir", default="/tmp/rlblocks-lerobot-video-cache", help="memmap caches (scratch)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     files = load_lerobot(args.dataset, progress=False).meta.video_files
-    backends = ["pyav"]
-    try:
-        from torchcodec.decoders import VideoDecoder  # noqa: F401
-
-        backends.append("torchcodec")
-    except (ImportError, RuntimeError, OSError):
-        pass
+    backends = [b for b in args.backends if b == "pyav" or _torchcodec_works()]
     rows: dict[str, list[dict]] = {}
     load = [os.getloadavg()]
     for _ in range(args.rounds):
         for backend in backends:
-            rows.setdefault(f"rlblocks ({backend})", []).append(ours(args.dataset, backend, args.n_single,
-                                                                     args.n_batches))
+            for storage in args.storages:
+                for label, where in (("", None), ("baseline ", args.baseline)):
+                    if label and not where:
+                        continue
+                    rows.setdefault(f"rlblocks {label}{storage} ({backend})", []).append(
+                        ours_in(where, args.dataset.resolve(), backend, args.n_single, args.n_batches, storage,
+                                args.cache_dir))
         if Path(args.lerobot_python).exists():
             rows.setdefault(f"lerobot 0.4.4 ({args.lerobot_backend})", []).append(
                 lerobot(args.lerobot_python, args.dataset, args.n_single, args.n_batches, args.lerobot_backend))
@@ -133,21 +160,35 @@ def main():
     print(f"dataset {args.dataset.name}: {sum(1 for _ in files)} video file(s); {args.rounds} interleaved rounds, "
           f"median; 1 thread each; load average (1 min) {min(x[0] for x in load):.1f}..{max(x[0] for x in load):.1f} "
           f"on {os.cpu_count()} cores (a shared machine)")
-    print(f"| {'frames/s':28} | {'single rb[i]':>12} | {'batch of 32':>12} | {'sequential':>12} |")
-    print(f"|{'-' * 30}|{'-' * 14}|{'-' * 14}|{'-' * 14}|")
-    for name, runs in rows.items():
-        cells = [statistics.median(r[k] for r in runs) if k in runs[0] else None
-                 for k in ("single", "batch32", "sequential")]
-        print(f"| {name:28} | " + " | ".join(f"{c:12.0f}" if c is not None else f"{'-':>12}" for c in cells) + " |")
-    # the load moves between rounds: ratios within a round are the steadier comparison
     peer = next((k for k in rows if k.startswith("lerobot")), None)
-    for name in (k for k in rows if k.startswith("rlblocks")):
-        ours_runs = rows[name]
-        parts = [f"sequential / raw PyAV {_ratio(ours_runs, rows['raw PyAV'], 'sequential')}"]
-        if peer is not None:
-            parts = [f"single / lerobot {_ratio(ours_runs, rows[peer], 'single')}",
-                     f"batch32 / lerobot {_ratio(ours_runs, rows[peer], 'batch32')}", *parts]
-        print(f"{name}: " + "; ".join(parts) + " (median of per-round ratios, each round's values)")
+    for clock in ("", "_cpu"):
+        what = "wall clock" if not clock else "CPU time of the process"
+        print(f"\nframes/s by the {what}:\n")
+        print(f"| {'frames/s':36} | {'single rb[i]':>12} | {'batch of 32':>12} | {'sequential':>12} |")
+        print(f"|{'-' * 38}|{'-' * 14}|{'-' * 14}|{'-' * 14}|")
+        for name, runs in rows.items():
+            cells = [statistics.median(r[k + clock] for r in runs) if k + clock in runs[0] else None
+                     for k in ("single", "batch32", "sequential")]
+            print(f"| {name:36} | " + " | ".join(f"{c:12.0f}" if c is not None else f"{'-':>12}" for c in cells)
+                  + " |")
+        print()
+        # the load moves between rounds: ratios within a round are the steadier comparison
+        for name in (k for k in rows if k.startswith("rlblocks")):
+            ours_runs = rows[name]
+            parts = [f"sequential / raw PyAV {_ratio(ours_runs, rows['raw PyAV'], 'sequential' + clock)}"]
+            if peer is not None:
+                parts = [f"single / lerobot {_ratio(ours_runs, rows[peer], 'single' + clock)}",
+                         f"batch32 / lerobot {_ratio(ours_runs, rows[peer], 'batch32' + clock)}", *parts]
+            print(f"- {name}: " + "; ".join(parts))
+    print("\n(ratios: median of the per-round ratios, [each round's])")
+
+
+def _torchcodec_works() -> bool:
+    try:
+        from torchcodec.decoders import VideoDecoder  # noqa: F401
+    except (ImportError, RuntimeError, OSError):
+        return False
+    return True
 
 
 def _ratio(a: list[dict], b: list[dict], key: str) -> str:

@@ -81,11 +81,56 @@ def read_manifest(entry: Path) -> dict | None:
     return manifest if isinstance(manifest, dict) and manifest.get("layout") == CACHE_LAYOUT else None
 
 
-def open_storage(entry: Path) -> tuple[LazyMemmapStorage, TensorDictBase]:
-    """The cached frames as a ``LazyMemmapStorage`` (nothing copied: it maps the entry's files) and as a TensorDict."""
+class MappedStorage(LazyMemmapStorage):
+    """A ``LazyMemmapStorage`` of a cache entry whose reads index plain tensors over copy-on-write maps of its files.
+
+    Indexing a TensorDict of ``MemoryMappedTensor`` s costs ~25 us a leaf in Python (``storage[i]`` of a 20-leaf frame:
+    ~0.5 ms); plain ``torch.Tensor`` s over the same files index in ~4 us a leaf. Samples hold the same values (plain
+    tensors, as an in-memory storage gives them), and the files are mapped privately: an in-place edit of a sample
+    (``rb[i]`` is a view) stays in this process and never reaches the cache on disk. The maps are made in each process
+    when the entry is opened (:func:`open_storage`; so a buffer keeps reading the files it opened after a rebuild
+    replaced them) and, in a process that unpickled the storage, on its first read; they are never pickled: the storage
+    still pickles as the entry's file names.
+    """
+
+    def map_private(self) -> TensorDictBase:
+        """The copy-on-write views of the stored frames (made now if absent, or if the storage was replaced)."""
+        plain = self.__dict__.get("_plain")
+        if plain is None or plain[0] is not self._storage:
+            plain = (self._storage, self._storage.apply(private_map))
+            self.__dict__["_plain"] = plain
+        return plain[1]
+
+    def get(self, index):
+        if not self.initialized or len(self) != self.max_size:
+            return super().get(index)
+        return self.map_private()[index]
+
+    def __getstate__(self):
+        state = super().__getstate__()
+        state.pop("_plain", None)
+        return state
+
+
+def private_map(tensor: torch.Tensor) -> torch.Tensor:
+    """A plain tensor over a copy-on-write map of a ``MemoryMappedTensor``'s file (writes stay in this process).
+
+    A tensor that is not the whole of its file (or has no file, or no bytes) is returned as a plain view of itself.
+    """
+    filename = getattr(tensor, "filename", None)
+    nbytes = tensor.numel() * tensor.element_size()
+    if filename is None or not nbytes or not tensor.is_contiguous() or os.path.getsize(filename) != nbytes:
+        return tensor.as_subclass(torch.Tensor)
+    raw = torch.from_numpy(np.memmap(filename, np.uint8, mode="c", shape=(nbytes,)))
+    return raw.view(tensor.dtype).reshape(tensor.shape)
+
+
+def open_storage(entry: Path) -> tuple[MappedStorage, TensorDictBase]:
+    """The cached frames as a :class:`MappedStorage` (nothing copied: it maps the entry's files) and as a TensorDict."""
     n = json.loads((entry / "storage_metadata.json").read_text())["len"]
-    storage = LazyMemmapStorage(n, scratch_dir=entry, existsok=True, auto_cleanup=False)
+    storage = MappedStorage(n, scratch_dir=entry, existsok=True, auto_cleanup=False)
     storage.loads(entry)
+    storage.map_private()
     return storage, TensorDict.load_memmap(entry)
 
 

@@ -34,6 +34,8 @@ BACKENDS = ("pyav", "torchcodec")
 CACHE_SIZE = 16
 #: frames of at most this many pixels are converted to RGB on one thread (larger ones on FFmpeg's automatic count)
 SMALL_FRAME = 640 * 480
+#: references per decode call up to which they are grouped in plain Python (numpy's per-call overhead dominates there)
+SMALL_BATCH = 64
 
 
 def require_av():
@@ -65,8 +67,9 @@ class PyAVDecoder:
     """One video file kept open in PyAV: decodes frames at sorted times, seeking only past keyframes.
 
     A wanted time ``t`` is served by decoding forward from the current position unless ``t`` lies behind it or a
-    keyframe more than two frames ahead of it precedes ``t`` (then one seek to that keyframe). Each frame must lie
-    within half a frame (``0.5 / fps``) of its time.
+    keyframe more than two frames ahead of it precedes ``t`` (then one seek to that keyframe, by its exact timestamp).
+    Each frame must lie within half a frame (``0.5 / fps``) of its time. Frames of at most :data:`SMALL_FRAME` pixels
+    are decoded on one thread.
     """
 
     def __init__(self, path: Path, fps: float):
@@ -78,11 +81,18 @@ class PyAVDecoder:
             if not self.container.streams.video:
                 raise LeRobotFormatError(f"{path}: holds no video stream.")
             self.stream = self.container.streams.video[0]
+            ctx = self.stream.codec_context
+            if ctx.width * ctx.height <= SMALL_FRAME:
+                # one decoding thread for small frames: handing a 96x96 frame between threads costs more than decoding
+                # it, and FFmpeg's output is bit-exact whatever the thread count
+                ctx.thread_count = 1
             base = self.stream.time_base
             self._base = float(base)
-            #: presentation times (s) of the keyframes, from one pass over the packets (no decoding)
-            self.keyframes = sorted(float(p.pts * base) for p in self.container.demux(self.stream)
-                                    if p.is_keyframe and p.pts is not None)
+            #: presentation timestamps of the keyframes (in ``time_base`` units, sorted), from one pass over the packets
+            self._key_pts = sorted(int(p.pts) for p in self.container.demux(self.stream)
+                                   if p.is_keyframe and p.pts is not None)
+            #: the same in seconds
+            self.keyframes = [float(pts * base) for pts in self._key_pts]
         except av.error.FFmpegError as err:
             raise self._error(err) from err
         self._frames, self._frame, self._frame_t, self._rgb = None, None, -np.inf, None
@@ -93,7 +103,10 @@ class PyAVDecoder:
                                   "truncated or corrupt.")
 
     def _seek(self, t: float) -> None:
-        self.container.seek(max(int(t / self.stream.time_base), 0), stream=self.stream, backward=True)
+        """Seek to the keyframe at or before ``t`` by its exact timestamp (a float rounded down can land one early)."""
+        i = bisect.bisect_right(self.keyframes, t) - 1
+        target = self._key_pts[i] if i >= 0 else (max(round(t / self._base), 0) if np.isfinite(t) else 0)
+        self.container.seek(target, stream=self.stream, backward=True)
         self._frames, self._frame, self._frame_t = self.container.decode(self.stream), None, -np.inf
         self._rgb = None
 
@@ -294,41 +307,61 @@ class LeRobotFrames(Transform):
         self.cache = DecoderCache(cache_size, backend)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        # A buffer may hand over its storage itself (rb[:]): work on a shallow copy so no transform writes into it.
-        tensordict = tensordict.copy()
-        if "task_index" in tensordict.keys():
-            index = tensordict["task_index"]
-            picked = np.array(self.tasks, dtype=object)[index.cpu().numpy()]
-            strings = picked.tolist() if isinstance(picked, np.ndarray) else str(picked)
-            # a single frame (rb[i]) has a 0-dim index: one string, not a stack
-            tensordict.set("task", strings if isinstance(strings, str) else NonTensorStack.from_list(strings))
         keys = tensordict.keys(include_nested=True)
+        found = []  # (key, [(prefix, reference TensorDict)]) of each video feature present
         for key in self.videos:
             key = key if isinstance(key, tuple) else (key,)
             refs = [(prefix, tensordict.get((*prefix, VIDEO_REF, *key))) for prefix in ((), ("next",))
                     if (*prefix, VIDEO_REF, *key) in keys]
             if refs:
-                pixels = self.decode([ref for _, ref in refs], key, tensordict.get("episode", None))
-                for (prefix, _), value in zip(refs, pixels, strict=True):
-                    tensordict.set((*prefix, *key), value)
+                found.append((key, refs))
+        # A buffer may hand over its storage itself (rb[:]): work on a shallow copy so no transform writes into it
+        # (the references dropped first, so that the copy has fewer levels to make).
         if VIDEO_REF in tensordict.keys():
             tensordict = tensordict.exclude(VIDEO_REF, ("next", VIDEO_REF))
+        tensordict = tensordict.copy()
+        if "task_index" in tensordict.keys():
+            index = tensordict["task_index"]
+            picked = self._task_array()[index.cpu().numpy()]
+            strings = picked.tolist() if isinstance(picked, np.ndarray) else str(picked)
+            # a single frame (rb[i]) has a 0-dim index: one string, not a stack
+            tensordict.set("task", strings if isinstance(strings, str) else NonTensorStack.from_list(strings))
+        episode = tensordict.get("episode", None)
+        for key, refs in found:
+            pixels = self.decode([ref for _, ref in refs], key, episode)
+            for (prefix, _), value in zip(refs, pixels, strict=True):
+                tensordict.set((*prefix, *key), value)
         return tensordict
 
     _call = forward
+
+    def _task_array(self) -> np.ndarray:
+        """The task strings as an object array (made once: indexing it by ``task_index`` picks a batch's strings)."""
+        tasks = self.__dict__.get("_tasks_np")
+        if tasks is None or len(tasks) != len(self.tasks):
+            tasks = self.__dict__["_tasks_np"] = np.array(self.tasks, dtype=object)
+        return tasks
 
     def decode(self, refs: list[TensorDictBase], key: tuple = (), episode: torch.Tensor | None = None
                ) -> list[torch.Tensor]:
         """The frames of each reference TensorDict (``file``, ``time`` entries) as ``float32 [*shape, C, H, W]``."""
         files = np.concatenate([ref["file"].reshape(-1).cpu().numpy() for ref in refs])
         times = np.concatenate([ref["time"].reshape(-1).cpu().numpy() for ref in refs])
-        order = np.lexsort((times, files))
-        f_sorted, t_sorted = files[order], times[order]
-        new = np.ones(len(order), bool)
-        new[1:] = (f_sorted[1:] != f_sorted[:-1]) | (t_sorted[1:] != t_sorted[:-1])
-        inverse = np.empty(len(order), np.int64)
-        inverse[order] = np.cumsum(new) - 1
-        u_files, u_times = f_sorted[new], t_sorted[new]
+        if len(files) <= SMALL_BATCH:  # a few frames (rb[i], small batches): Python's sort beats numpy's call overhead
+            pairs = list(zip(files.tolist(), times.tolist(), strict=True))
+            distinct = sorted(set(pairs))
+            where = {p: i for i, p in enumerate(distinct)}
+            inverse = np.array([where[p] for p in pairs], np.int64)
+            u_files = np.array([f for f, _ in distinct], np.int64)
+            u_times = np.array([t for _, t in distinct], np.float64)
+        else:
+            order = np.lexsort((times, files))
+            f_sorted, t_sorted = files[order], times[order]
+            new = np.ones(len(order), bool)
+            new[1:] = (f_sorted[1:] != f_sorted[:-1]) | (t_sorted[1:] != t_sorted[:-1])
+            inverse = np.empty(len(order), np.int64)
+            inverse[order] = np.cumsum(new) - 1
+            u_files, u_times = f_sorted[new], t_sorted[new]
         bounds = np.r_[0, np.nonzero(u_files[1:] != u_files[:-1])[0] + 1, len(u_files)]
         frames = None
         for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
@@ -349,15 +382,19 @@ class LeRobotFrames(Transform):
                 raise LeRobotFormatError(f"video {key}: {self.video_files[f]} holds frames of {decoded.shape[1:]} but "
                                          f"other files of the feature hold {frames.shape[1:]}; re-encode it.")
             frames[lo:hi] = decoded
-        unique = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(255.0)  # each distinct frame converted once
+        # Each output converted from the uint8 frames it holds (x.float() / 255 in float32), into memory of its own: no
+        # two outputs share memory (an in-place edit of one never shows in another), and no frame is converted to
+        # float and then copied again. Layouts as before: the first output, when its frames are distinct and in order
+        # (a sequential read), in the frames' own [N, H, W, C] memory order; the others contiguous [N, C, H, W].
         out, start = [], 0
         for k, ref in enumerate(refs):
             n = ref.batch_size.numel()
             seg = inverse[start:start + n]
-            if k == 0 and n and (np.diff(seg) == 1).all():  # distinct frames in order (a sequential read): a view
-                pixels = unique[int(seg[0]):int(seg[0]) + n]
-            else:  # a copy, so that no two outputs share memory (an in-place edit of one never shows in another)
-                pixels = unique.index_select(0, torch.from_numpy(seg))
+            if k == 0 and n and (np.diff(seg) == 1).all():
+                pixels = torch.from_numpy(frames[int(seg[0]):int(seg[0]) + n]).permute(0, 3, 1, 2)
+            else:
+                pixels = torch.from_numpy(frames[seg]).permute(0, 3, 1, 2).contiguous()
+            pixels = pixels.float().div_(255.0)
             out.append(pixels.reshape(*ref.batch_size, *pixels.shape[1:]).to(ref.device))
             start += n
         return out

@@ -117,6 +117,29 @@ def test_memmap_samples_equal_memory(tmp_path, reach):
     assert b["observation", "state"].shape == (32, 3, 13) and b["action_is_pad"].shape == (32, 3)
 
 
+def test_single_frames_equal_memory_and_never_write_the_cache(tmp_path, reach):
+    """rb[i] from the memmap path (plain copy-on-write views) equals the in-memory rb[i]; an in-place edit of a sample
+    stays in this process: the cache files on disk, and a buffer that maps them afresh, keep the stored values."""
+    mem = load_lerobot(reach, progress=False)
+    mm = load_lerobot(reach, storage="memmap", cache_dir=tmp_path, progress=False)
+    for i in (0, 49, 50, 517, len(mem) - 1):
+        a, b = mem[i], mm[i]
+        assert set(a.keys(True, True)) == set(b.keys(True, True))
+        for key in a.keys(include_nested=True, leaves_only=True):
+            if isinstance(a.get(key), torch.Tensor):
+                assert a.get(key).dtype == b.get(key).dtype and torch.equal(a.get(key), b.get(key)), (i, key)
+        assert type(b["action"]) is torch.Tensor  # a plain tensor, as the in-memory storage gives
+    files = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in mm.meta.cache.rglob("*.memmap")}
+    want = mem[3]["action"].clone()
+    mm[3]["action"].add_(100.0)  # rb[i] is a view of the storage
+    mm[3:5]["observation", "state"].mul_(0.0)
+    assert {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in mm.meta.cache.rglob("*.memmap")} == files
+    fresh = load_lerobot(reach, storage="memmap", cache_dir=tmp_path, progress=False)
+    assert not fresh.meta.cache_built
+    assert torch.equal(fresh[3]["action"], want)
+    assert torch.equal(fresh[3:5]["observation", "state"], mem[3:5]["observation", "state"])
+
+
 def test_cache_reused_until_a_file_changes(tmp_path, copy_of, lr):
     root, cache = copy_of("reach"), tmp_path / "cache"
     first = load_lerobot(root, storage="memmap", cache_dir=cache, progress=False)

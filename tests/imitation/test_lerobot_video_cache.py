@@ -252,3 +252,66 @@ def test_video_windows_equal_lerobot(pusht, backend):
                                atol=0)
     np.testing.assert_array_equal(got["observation", "image_is_pad"].numpy(), ref["image_is_pad"])
     assert ref["image_is_pad"][:, 0].any() and ref["image_is_pad"][:, -1].any()
+
+
+def test_grouping_paths_decode_the_same_frames(tmp_path):
+    """LeRobotFrames.decode groups a few references in Python and many with numpy: both give, for references across
+    files with duplicates and in any order, each file's frames from a full decode (as float32 [C, H, W] in [0, 1])."""
+    from tensordict import TensorDict
+
+    from rlblocks.imitation.lerobot import video as lerobot_video
+
+    videos = [_write_video(tmp_path / "a.mp4", 30, 32, 2, 0), _write_video(tmp_path / "b.mp4", 30, 32, 5, 1)]
+    full = [torch.from_numpy(_full_decode(p)).permute(0, 3, 1, 2).float() / 255 for p in videos]
+    frames = lerobot_video.LeRobotFrames([], [], videos, FPS)
+    rng = np.random.default_rng(3)
+    for n in (1, 7, lerobot_video.SMALL_BATCH // 2, 3 * lerobot_video.SMALL_BATCH):
+        shape = (n,) if n > 1 else ()
+        file = torch.from_numpy(rng.integers(0, 2, n))
+        index = torch.from_numpy(rng.integers(0, 30, n))
+        succ = torch.minimum(index + 1, torch.tensor(29))
+        refs = [TensorDict({"file": file.reshape(shape), "time": (index / FPS).double().reshape(shape)}, shape),
+                TensorDict({"file": file.reshape(shape), "time": (succ / FPS).double().reshape(shape)}, shape)]
+        got = frames.decode(refs)
+        for out, rows in zip(got, (index, succ), strict=True):
+            want = torch.stack([full[f][r] for f, r in zip(file.tolist(), rows.tolist(), strict=True)])
+            assert out.shape == (*shape, 3, 32, 32) and out.dtype == torch.float32
+            torch.testing.assert_close(out.reshape(n, 3, 32, 32), want, rtol=0, atol=0)
+        assert got[0].untyped_storage().data_ptr() != got[1].untyped_storage().data_ptr()
+
+
+def test_seek_lands_on_the_keyframe_before(tmp_path, monkeypatch):
+    """A frame behind the decoder is reached by one seek to the keyframe at or before it and decoding forward from
+    there: no frame before that keyframe is decoded (a seek to a float time rounded down landed one keyframe early)."""
+    from rlblocks.imitation.lerobot.video import PyAVDecoder
+
+    gop, n = 4, 40
+    path = _write_video(tmp_path / "g.mp4", n, 32, gop, 0)
+    full = _full_decode(path)
+    decoded = []
+    real = PyAVDecoder._seek
+
+    def counting(self, t):
+        real(self, t)
+        frames = self._frames
+
+        def counted():
+            for frame in frames:
+                decoded.append(round(float(frame.pts * self.stream.time_base) * FPS))
+                yield frame
+
+        self._frames = counted()
+
+    monkeypatch.setattr(PyAVDecoder, "_seek", counting)
+    decoder = PyAVDecoder(path, FPS)
+    keys = sorted(round(k * FPS) for k in decoder.keyframes)  # x264 adds some past every gop-th (scene cuts)
+    assert 1 < len(keys) < n // 2
+    steps = 0
+    for frame in (37, 8, 21, 12, 3, 36, 4, 39, 1):  # each behind the last: a seek every time
+        decoded.clear()
+        np.testing.assert_array_equal(decoder.frames(np.array([frame / FPS])), full[[frame]])
+        key = max(k for k in keys if k <= frame)
+        assert decoded == list(range(key, frame + 1)), frame
+        steps += frame - key
+    assert steps > 0  # some frames are not keyframes: decoding from the right keyframe matters
+    decoder.close()
