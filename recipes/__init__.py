@@ -32,7 +32,7 @@ RECIPES: dict[str, tuple[str, str]] = {
     ),
     "dagger-pointmaze": (
         "rlblocks.recipes.dagger_pointmaze",
-        "Compounding errors on PointMaze Medium: success vs expert labels for BC, DAgger, short-prefix BC (PNG).",
+        "Compounding errors on PointMaze Medium: success vs expert labels, BC / DAgger / expert-driven rounds (PNG).",
     ),
     "maxent-irl-gridworld": (
         "rlblocks.recipes.maxent_irl_gridworld",

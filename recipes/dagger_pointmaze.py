@@ -1,22 +1,26 @@
-"""dagger-pointmaze: where BC's errors compound (PointMaze Medium), success vs expert labels for BC, DAgger and
-the short-prefix ablation.
+"""dagger-pointmaze: success vs expert labels of BC, DAgger and two ablations where BC's errors compound.
 
-A ball must reach a random goal from a random start in the Medium maze; the scripted shortest-path expert
-(``pointmaze_expert``) succeeds almost always in about 100 steps. BC (``train_bc``, fresh actor per point) learns
-from ``n`` full expert demonstrations for each ``n`` in ``--bc-demos``. DAgger (Ross, Gordon & Bagnell 2011;
-``rlblocks.imitation.dagger``) starts from ``--demos`` demonstrations; in round ``i`` the learner (the expert
-with probability ``--beta``^i) drives for ``--frames-per-round`` steps from a reset, the expert labels the
-visited states and the actor is retrained (warm start). The ablation is BC on the first ``--prefix`` frames of
-many demonstrations, at DAgger's label counts: DAgger's many resets but the expert's state distribution, so if it
-matches DAgger the gain came from resets, not from correcting compounding errors. All are scored on the same
-``--eval-episodes`` start/goal pairs (one batched rollout); "labels to target" compares whole successes with the
-expert's (``labels_to_reach``).
+Every episode starts in the maze cell ``--start-cell`` and has its goal in ``--goal-cell`` (both jittered within
+their cell by the env), eleven cells apart along a path with six turns; the scripted shortest-path expert
+(``pointmaze_expert``) always succeeds, in about 230 steps. BC (``train_bc``, fresh actor per point, trained to
+``max(--bc-steps, --bc-epochs passes)``) learns from ``n`` full demonstrations for each ``n`` in ``--bc-demos``: it
+fits a tube around the demonstrated paths, and once its small errors take the ball out of the tube they compound
+(Ross, Gordon & Bagnell 2011: ``O(T^2 eps)``). DAgger (``rlblocks.imitation.dagger``) starts from the BC fit on
+``--demos`` demonstrations; in round ``i`` the learner (the expert with probability ``--beta``^i) drives for
+``--frames-per-round`` steps from a reset, the expert labels the visited states and the actor is trained further
+(``--train-steps``, warm start). Two ablations at DAgger's label counts: "expert rounds" runs the same loop with the
+expert driving (beta 1: the same resets, labels and training, only the state distribution differs) and "prefix"
+is BC on the first ``--prefix`` frames of many demonstrations (the many-resets explanation of DAgger's gain on
+FetchReach). All are scored on the same ``--eval-episodes`` episodes (one batched rollout, the same seed), with the
+learner's action error on its own visited states against the expert's labels; "labels to target" compares whole
+successes with the expert's (``labels_to_reach``).
 
-    rlblocks run dagger-pointmaze --bc-demos 4,16,64 --demos 4 --rounds 10 --beta 0.7
+    rlblocks run dagger-pointmaze            # the defaults show the claim; ~25 min on a shared core
 """
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 import os
@@ -64,23 +68,34 @@ def _goal_cell(text: str) -> str:
 @dataclass
 class Config:
     env: str = flag("PointMaze_Medium-v3", "gymnasium-robotics maze id", check=registered_env)
-    goal_cell: str = flag("", "ROW,COL: every goal in that maze cell, starts anywhere else (empty: a random goal "
-                          "per episode)", check=_goal_cell)
-    bc_demos: str = flag("4,16,64", "increasing demo counts for the BC curve", check=_counts)
-    demos: int = flag(4, "demonstrations DAgger starts from", range="[1, inf)")
-    rounds: int = flag(10, "DAgger rounds", range="[0, inf)")
-    beta: float = flag(0.7, "beta_i = p^(i+1): the expert's share in round i+1 (0: the learner always acts)",
+    goal_cell: str = flag("6,5", "ROW,COL: every goal in that maze cell (empty: a random goal per episode)",
+                          check=_goal_cell)
+    start_cell: str = flag("1,1", "ROW,COL: every start in that maze cell (needs --goal-cell; empty: starts anywhere "
+                           "else)", check=_goal_cell)
+    bc_demos: str = flag("1,2,4,8,16,32", "increasing demo counts for the BC curve", check=_counts)
+    demos: int = flag(1, "demonstrations DAgger starts from", range="[1, inf)")
+    rounds: int = flag(8, "DAgger rounds", range="[0, inf)")
+    beta: float = flag(0.0, "beta_i = p^(i+1): the expert's share in round i+1 (0: the learner always acts)",
                        range="[0, 1)")
     frames_per_round: int = flag(200, "learner steps collected and labelled per round", range="[1, inf)")
-    prefix: int = flag(20, "frames kept of each demonstration in the ablation", range="[1, inf)")
-    ablation_every: int = flag(5, "ablation at DAgger's label counts of every k-th round (0: none)", range="[0, inf)")
+    prefix: int = flag(20, "frames kept of each demonstration in the prefix ablation", range="[1, inf)")
+    ablation_every: int = flag(2, "ablations at DAgger's label counts of every k-th round (0: none)",
+                               range="[0, inf)")
+    expert_rounds: bool = flag(True, "run the expert-driven ablation (DAgger's loop with beta 1)")
     train_steps: int = flag(1000, "gradient steps per DAgger round (warm start)", range="[1, inf)")
-    bc_steps: int = flag(1000, "gradient steps of each BC / ablation fit (from scratch)", range="[1, inf)")
+    bc_steps: int = flag(2000, "fewest gradient steps of each BC / round-0 / prefix fit (from scratch)",
+                         range="[1, inf)")
+    bc_epochs: float = flag(100.0, "a BC fit takes max(--bc-steps, ceil(epochs * frames / batch)) steps, so large "
+                            "sets are trained as long per frame as small ones", range="[0, inf)")
+    lr_drops: int = flag(1, "lr phases of a BC fit: the steps are split in this many equal phases, each at a third "
+                         "of the last's lr (1: constant lr)", range="[1, inf)")
     batch_size: int = flag(256, "frames per gradient step", range="[1, inf)")
     lr: float = flag(1e-3, "Adam learning rate", range="(0, inf)")
     hidden: int = flag(256, "width of the actor's two hidden layers", range="[1, inf)")
-    eval_episodes: int = flag(50, "evaluation episodes per point (run as one batch of envs)", range="[1, inf)")
-    max_steps: int = flag(400, "steps per episode (demonstrations and evaluation)", range="[1, inf)")
+    eval_episodes: int = flag(100, "evaluation episodes per point (run as one batch of envs)", range="[1, inf)")
+    max_steps: int = flag(300, "steps per episode (demonstrations and evaluation)", range="[1, inf)")
+    heldout_demos: int = flag(16, "fresh demonstrations on which each fit's action error on the expert's own states "
+                              "is measured (0: none)", range="[0, inf)")
     target: float = flag(0.95, "fraction of the expert's success whose label cost is reported", range="[0, 1]")
     seed: int = flag(0, "random seed", range="[0, inf)")
     device: str = flag("cpu", "torch device of the actor", check=valid_device, shapes_run=False)
@@ -100,25 +115,39 @@ def make_actor(obs_dim: int, act_dim: int, hidden: int, device: str = "cpu"):
     return TensorDictModule(net, in_keys=["observation"], out_keys=["action"]).to(device)
 
 
+def label_axis(ax, labels) -> None:
+    """Log-scaled expert-label axis with plain-number ticks at 1, 2, 5 x 10^k over the range of ``labels``."""
+    from matplotlib.ticker import FixedLocator, NullFormatter, NullLocator, ScalarFormatter
+
+    ax.set_xscale("log")
+    lo, hi = min(labels), max(labels)
+    ticks = [m * 10 ** k for k in range(0, 9) for m in (1, 2, 5) if lo / 1.5 <= m * 10 ** k <= hi * 1.5]
+    ax.xaxis.set_major_locator(FixedLocator(ticks))
+    ax.xaxis.set_major_formatter(ScalarFormatter())
+    ax.xaxis.set_minor_locator(NullLocator())
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.set_xlabel("expert labels (log scale)")
+
+
 def plot_success(curves: dict, path: Path, *, target: float, title: str) -> Path:
-    """Success vs expert labels, one marked line per method (log-scaled labels), the target as a dashed line."""
+    """Success vs expert labels, one marked line per method (log-scaled labels), the target as a dashed line, the
+    legend below the axes."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 4))
+    fig, ax = plt.subplots(figsize=(7, 5))
     for label, (x, y) in curves.items():
         ax.plot(x, y, marker="" if label == "expert" else "o", linestyle=":" if label == "expert" else "-",
                 label=label)
     ax.axhline(target, color="grey", linestyle="--", linewidth=1, label=f"target {target:.0%}")
-    ax.set_xscale("log")
+    label_axis(ax, [n for x, _ in curves.values() for n in x])
     ax.set_ylim(-0.03, 1.03)
-    ax.set_xlabel("expert labels (log scale)")
     ax.set_ylabel("success rate")
-    ax.set_title(title)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8, loc="lower right")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.png")
     fig.tight_layout()
@@ -128,26 +157,34 @@ def plot_success(curves: dict, path: Path, *, target: float, title: str) -> Path
     return path
 
 
-def maze_kwargs(env_id: str, cell: str) -> dict:
-    """``gymnasium.make`` arguments that put every episode's goal in the maze cell ``ROW,COL`` (its map with a ``"g"``
-    there: the start is then drawn from the other free cells); ``{}`` for an empty ``cell``."""
+def maze_kwargs(env_id: str, cell: str, start: str = "") -> dict:
+    """``gymnasium.make`` arguments that put every episode's goal in the maze cell ``cell`` (``"ROW,COL"``: its map
+    with a ``"g"`` there; the start is then drawn from the other free cells) and, with ``start``, every start in
+    that cell (an ``"r"`` there); ``{}`` for an empty ``cell`` (``start`` needs a ``cell``)."""
     import copy
 
     import gymnasium as gym
     import gymnasium_robotics
 
     if not cell.strip():
+        if start.strip():
+            raise SystemExit(f"--start-cell {start} needs a --goal-cell (the env draws goals from the free cells "
+                             "only when no start cell is marked)")
         return {}
     gym.register_envs(gymnasium_robotics)
     maze = copy.deepcopy(gym.spec(env_id).kwargs.get("maze_map"))
     if maze is None:
         raise SystemExit(f"--goal-cell: {env_id} has no maze_map to place a goal in: pass a PointMaze id")
-    row, col = (int(x) for x in cell.split(","))
-    if not (0 <= row < len(maze) and 0 <= col < len(maze[0])) or maze[row][col] != 0:
-        free = [(r, c) for r, line in enumerate(maze) for c, v in enumerate(line) if v == 0]
-        raise SystemExit(f"--goal-cell {cell}: not a free cell of {env_id}'s {len(maze)}x{len(maze[0])} map (free "
-                         f"cells: {free})")
-    maze[row][col] = "g"
+    free = [(r, c) for r, line in enumerate(maze) for c, v in enumerate(line) if v == 0]
+    marks = [("--goal-cell", cell, "g")] + ([("--start-cell", start, "r")] if start.strip() else [])
+    for name, text, mark in marks:
+        row, col = (int(x) for x in text.split(","))
+        if (row, col) not in free:
+            raise SystemExit(f"{name} {text}: not a free cell of {env_id}'s {len(maze)}x{len(maze[0])} map (free "
+                             f"cells: {free})")
+        if maze[row][col] != 0:
+            raise SystemExit(f"{name} {text}: already the goal cell; pick another start cell")
+        maze[row][col] = mark
     return {"maze_map": maze}
 
 
@@ -210,10 +247,51 @@ def pow_schedule(p: float, i: int) -> float:
     return p ** (i + 1)
 
 
+def rollout_score(env, policy, expert, max_steps: int) -> dict:
+    """One rollout of ``policy`` over the batched maze ``env`` (each sub-env's first episode): ``success`` (rate at
+    the episode's last step) and ``action_mse``, the mean over the states the policy visited (up to each episode's
+    done step) of ``|policy(s) - expert(s)|^2``: its error on its own state distribution."""
+    with torch.no_grad():
+        td = env.rollout(max_steps, policy, break_when_any_done=False)
+        done = td.get(("next", "done")).squeeze(-1).clone()
+        done[:, -1] = True
+        last = done.float().argmax(-1)
+        success = td.get(("next", "success")).squeeze(-1).gather(-1, last.unsqueeze(-1)).float().mean().item()
+        mask = torch.arange(td.shape[-1], device=last.device) <= last.unsqueeze(-1)
+        label = expert(td.select("observation").clone()).get("action")
+        err = (label - td.get("action")).pow(2).sum(-1)[mask].mean().item()
+    return {"success": success, "action_mse": err}
+
+
+def fit_steps(frames: int, *, steps: int, epochs: float, batch_size: int) -> int:
+    """Gradient steps of a BC fit on ``frames`` frames: ``max(steps, ceil(epochs * frames / batch_size))``."""
+    return max(steps, math.ceil(epochs * frames / batch_size))
+
+
+def train_phases(actor, buffer, steps: int, *, lr: float, phases: int, batch_size: int) -> float:
+    """``train_bc`` for ``steps`` steps split into ``phases`` equal phases, the lr divided by 3 from one phase to the
+    next (one Adam throughout); returns the mean loss over the last 10% of the steps."""
+    optimizer = torch.optim.Adam(actor.parameters(), lr=lr)
+    from rlblocks.imitation import train_bc
+
+    metrics = []
+    for k in range(phases):
+        n = steps // phases + (1 if k < steps % phases else 0)
+        if n == 0:
+            continue
+        for group in optimizer.param_groups:
+            group["lr"] = lr / 3 ** k
+        metrics.append(train_bc(actor, buffer, steps=n, optimizer=optimizer, batch_size=batch_size,
+                                progress=False)["loss"])
+    loss = torch.cat(metrics)
+    return loss[-max(1, math.ceil(0.1 * loss.numel())):].mean().item()
+
+
 def main(argv=None, prog: str = "dagger-pointmaze", defaults: dict | None = None) -> dict:
     cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
     check_workers(cfg.backend, cfg.workers)
     bc_counts = [int(x) for x in cfg.bc_demos.split(",") if x.strip()]
+    maze = maze_kwargs(cfg.env, cfg.goal_cell, cfg.start_cell)
     out = Path(cfg.out_dir)
     run = RunDir(out, recipe=recipe_name(prog), cfg=cfg, outputs=["metrics.csv", "success_vs_labels.png"],
                  checkpoint=None)
@@ -221,98 +299,126 @@ def main(argv=None, prog: str = "dagger-pointmaze", defaults: dict | None = None
     seed_everything(cfg.seed)
 
     from rlblocks.envs.goal_env import make_goal_env
-    from rlblocks.imitation import dagger, pointmaze_expert, train_bc
-    from rlblocks.imitation.dagger import evaluate_policy, labels_to_reach
+    from rlblocks.imitation import dagger, pointmaze_expert
+    from rlblocks.imitation.dagger import labels_to_reach
 
-    maze = maze_kwargs(cfg.env, cfg.goal_cell)
     env = make_goal_env(cfg.env, seed=cfg.seed + 1, device=cfg.device, max_episode_steps=cfg.max_steps, **maze)
     batched = make_batched_maze_env(cfg.env, cfg.eval_episodes, seed=cfg.seed + 2, max_steps=cfg.max_steps, **maze)
     expert = pointmaze_expert(env).to(cfg.device)
     obs_dim, act_dim = env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
     log = MetricsCSV(out / "metrics.csv", step="labels")
     start = time.perf_counter()
+    curves = {name: {"labels": [], "success": [], "onpolicy_mse": [], "heldout_mse": [], "train_loss": [],
+                     "demos": []} for name in ("bc", "dagger", "expert_rounds", "prefix")}
 
-    def score(policy) -> float:
-        batched.set_seed(cfg.seed + 2)  # every point is scored on the same start/goal pairs
-        ev = evaluate_policy(batched, policy, episodes=cfg.eval_episodes, max_steps=cfg.max_steps)
-        return ev["success"].float().mean().item()
+    def score(policy) -> dict:
+        batched.set_seed(cfg.seed + 2)  # every point is scored on the same episodes
+        return rollout_score(batched, policy, expert, cfg.max_steps)
 
-    def fit(frames: list) -> tuple[int, float]:
+    expert_success = score(expert)["success"]
+    log.log(0, {"expert/success_rate": expert_success})
+
+    # the demonstrations: fresh episodes (not the evaluation ones), shared by BC, DAgger and the ablations
+    batched.set_seed(cfg.seed + 10_000)
+    demos = expert_demos(batched, expert, max(bc_counts + [cfg.demos]), cfg.max_steps)
+    heldout = None
+    if cfg.heldout_demos:
+        batched.set_seed(cfg.seed + 30_000)
+        heldout = torch.cat(expert_demos(batched, expert, cfg.heldout_demos, cfg.max_steps)).to(cfg.device)
+
+    def point(name: str, labels: int, actor, loss: float, demos_used: int | None = None) -> None:
+        row = {"labels": labels, "train_loss": loss, **{k: v for k, v in score(actor).items()}}
+        row["onpolicy_mse"] = row.pop("action_mse")
+        if heldout is not None:
+            with torch.no_grad():
+                row["heldout_mse"] = (actor(heldout.select("observation").clone()).get("action") -
+                                      heldout.get("action")).pow(2).sum(-1).mean().item()
+        row["demos"] = demos_used
+        for key, value in row.items():
+            if key in curves[name] and value is not None:
+                curves[name][key].append(value)
+        log.log(labels, {f"{name}/{'success_rate' if k == 'success' else k}": v for k, v in row.items()
+                         if k != "labels" and v is not None})
+
+    def fit(frames: list):
         torch.manual_seed(cfg.seed)
         buffer = as_buffer(frames, 0, cfg.device)
         actor = make_actor(obs_dim, act_dim, cfg.hidden, cfg.device)
-        train_bc(actor, buffer, steps=cfg.bc_steps, lr=cfg.lr, batch_size=cfg.batch_size, progress=False)
-        return len(buffer), score(actor)
-
-    expert_success = score(expert)
-    log.log(0, {"expert/success_rate": expert_success})
-
-    # the demonstrations: fresh start/goal pairs (not the evaluation ones), shared by BC, DAgger and the ablation
-    batched.set_seed(cfg.seed + 10_000)
-    demos = expert_demos(batched, expert, max(bc_counts + [cfg.demos]), cfg.max_steps)
+        steps = fit_steps(len(buffer), steps=cfg.bc_steps, epochs=cfg.bc_epochs, batch_size=cfg.batch_size)
+        loss = train_phases(actor, buffer, steps, lr=cfg.lr, phases=cfg.lr_drops, batch_size=cfg.batch_size)
+        return actor, len(buffer), loss
 
     # BC: one fresh actor per demo count, trained on the first n full demonstrations
-    bc = {"demos": [], "labels": [], "success": []}
+    fitted = {}
     for n in tqdm(bc_counts, desc=f"{prog} [bc]", unit="fit"):
-        labels, success = fit(demos[:n])
-        bc["demos"].append(n), bc["labels"].append(labels), bc["success"].append(success)
-        log.log(labels, {"bc/success_rate": success, "bc/demos": n})
+        fitted[n] = fit(demos[:n])
+        point("bc", fitted[n][1], fitted[n][0], fitted[n][2], n)
 
-    # DAgger: from cfg.demos demonstrations, rounds of expert-labelled rollouts of the learner/expert mixture
-    torch.manual_seed(cfg.seed)
-    env.set_seed(cfg.seed + 1)
-    buffer = as_buffer(demos[: cfg.demos], sum(len(d) for d in demos[: cfg.demos]) +
-                       cfg.rounds * cfg.frames_per_round, cfg.device)
-    actor = make_actor(obs_dim, act_dim, cfg.hidden, cfg.device)
-    m = dagger(env, actor, expert, buffer, rounds=cfg.rounds, beta=functools.partial(pow_schedule, cfg.beta),
-               frames_per_round=cfg.frames_per_round, backend=cfg.backend, workers=cfg.workers, seed=cfg.seed + 1,
-               make_env=functools.partial(make_goal_env, cfg.env, device=cfg.device, max_episode_steps=cfg.max_steps,
-                                          **maze),
-               train_steps=cfg.train_steps, lr=cfg.lr, batch_size=cfg.batch_size, eval_episodes=cfg.eval_episodes,
-               eval_max_steps=cfg.max_steps, eval_env=batched, progress=False)
-    dg = {"labels": m["labels"].tolist(), "success": m["success_rate"].tolist()}
-    for labels, success in zip(dg["labels"], dg["success"], strict=True):
-        log.log(labels, {"dagger/success_rate": success})
+    # DAgger: from the BC fit on cfg.demos demonstrations, rounds of expert-labelled rollouts of the mixture;
+    # the expert-rounds ablation runs the same loop (same resets, labels, training) with the expert driving
+    round0, labels0, loss0 = fitted[cfg.demos] if cfg.demos in fitted else fit(demos[: cfg.demos])  # the same fit
+    point("dagger", labels0, round0, loss0)
+    every = cfg.ablation_every
+    picks = {i for i in range(cfg.rounds) if every and (i + 1) % every == 0}
+    make_env = functools.partial(make_goal_env, cfg.env, device=cfg.device, max_episode_steps=cfg.max_steps, **maze)
+    loops = [("dagger", lambda i: pow_schedule(cfg.beta, i), set(range(cfg.rounds)))]
+    if cfg.expert_rounds and picks:
+        loops.append(("expert_rounds", lambda i: 1.0, picks))
+    for name, beta_of, scored in loops:
+        torch.manual_seed(cfg.seed)
+        env.set_seed(cfg.seed + 1)  # both loops reset to the same start states
+        actor = copy.deepcopy(round0)
+        optimizer = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
+        buffer = as_buffer(demos[: cfg.demos], labels0 + cfg.rounds * cfg.frames_per_round, cfg.device)
+        for i in tqdm(range(cfg.rounds), desc=f"{prog} [{name}]", unit="round"):
+            m = dagger(env, actor, expert, buffer, rounds=1, beta=[beta_of(i)], frames_per_round=cfg.frames_per_round,
+                       backend=cfg.backend, workers=cfg.workers, seed=cfg.seed + 1 + i, make_env=make_env,
+                       train_steps=cfg.train_steps, optimizer=optimizer, batch_size=cfg.batch_size,
+                       initial_train=False, progress=False)
+            if i in scored:
+                point(name, int(m["labels"][-1]), actor, float(m["bc_loss"][-1]))
 
-    # ablation: BC on the first cfg.prefix frames of as many demonstrations as DAgger's label counts need
-    ab = {"demos": [], "labels": [], "success": []}
-    picks = dg["labels"][cfg.ablation_every::cfg.ablation_every] if cfg.ablation_every else []
-    if picks:
-        need = 2 * math.ceil(max(picks) / cfg.prefix)  # spare ones: an episode can end before the prefix
+    # prefix ablation: BC on the first cfg.prefix frames of as many demonstrations as DAgger's label counts need
+    targets = [curves["dagger"]["labels"][i + 1] for i in sorted(picks)]
+    if targets:
+        need = 2 * math.ceil(max(targets) / cfg.prefix)  # spare ones: an episode can end before the prefix
         batched.set_seed(cfg.seed + 20_000)
         short = [d[: cfg.prefix] for d in expert_demos(batched, expert, need, min(cfg.prefix, cfg.max_steps))]
-        for target_labels in tqdm(picks, desc=f"{prog} [ablation]", unit="fit"):
+        for target_labels in tqdm(targets, desc=f"{prog} [prefix]", unit="fit"):
             k, total = 0, 0
             while total < target_labels and k < len(short):
                 total, k = total + len(short[k]), k + 1
-            labels, success = fit(short[:k])
-            ab["demos"].append(k), ab["labels"].append(labels), ab["success"].append(success)
-            log.log(labels, {"prefix/success_rate": success, "prefix/demos": k})
+            actor, labels, loss = fit(short[:k])
+            point("prefix", labels, actor, loss, k)
     env.close()
     batched.close()
     seconds = time.perf_counter() - start
 
     def to_target(curve):
+        if not curve["labels"]:
+            return None
         return labels_to_reach(curve["labels"], curve["success"], cfg.eval_episodes, cfg.target,
                                reference=expert_success)
 
-    summary = {"expert_success": expert_success, "bc": bc, "dagger": dg, "prefix": ab, "seconds": seconds,
-               "bc_labels_to_target": to_target(bc), "dagger_labels_to_target": to_target(dg),
-               "prefix_labels_to_target": to_target(ab) if ab["labels"] else None}
-    curves = {"BC (full demos)": (bc["labels"], bc["success"]),
-              f"DAgger ({cfg.demos} demo + {cfg.frames_per_round} labels/round)": (dg["labels"], dg["success"])}
-    if ab["labels"]:
-        curves[f"BC on {cfg.prefix}-frame prefixes (ablation)"] = (ab["labels"], ab["success"])
-    curves["expert"] = ([min(bc["labels"] + dg["labels"]), max(bc["labels"] + dg["labels"])], [expert_success] * 2)
-    png = plot_success(curves, out / "success_vs_labels.png", target=cfg.target * expert_success,
-                       title=f"{cfg.env}: success over {cfg.eval_episodes} episodes")
+    summary = {"expert_success": expert_success, **curves, "seconds": seconds,
+               **{f"{k}_labels_to_target": to_target(c) for k, c in curves.items()}}
+    names = {"bc": "BC (full demos)", "dagger": f"DAgger ({cfg.demos} demo + {cfg.frames_per_round} labels/round)",
+             "expert_rounds": "ablation: DAgger's loop, expert driving",
+             "prefix": f"ablation: BC on {cfg.prefix}-frame prefixes"}
+    plotted = {names[k]: (c["labels"], c["success"]) for k, c in curves.items() if c["labels"]}
+    every_label = [n for c in curves.values() for n in c["labels"]]
+    plotted["expert"] = ([min(every_label), max(every_label)], [expert_success] * 2)
+    where = f"start cell {cfg.start_cell or 'any'}, goal cell {cfg.goal_cell or 'any'}"
+    png = plot_success(plotted, out / "success_vs_labels.png", target=cfg.target * expert_success,
+                       title=f"{cfg.env} ({where}), seed {cfg.seed}\nsuccess over {cfg.eval_episodes} episodes")
     summary["png"] = str(png)
-    print(f"{prog} ({seconds:.0f} s): expert {expert_success:.2f}; labels -> success")
-    for name, c in (("BC", bc), ("DAgger", dg), ("prefix", ab)):
-        print(f"  {name:7s}" + ", ".join(f"{n}: {s:.2f}" for n, s in zip(c["labels"], c["success"], strict=True)))
-    reached = {k: summary[f"{k}_labels_to_target"] for k in ("bc", "dagger", "prefix")}
+    print(f"{prog} ({seconds:.0f} s): expert {expert_success:.2f}; labels -> success (action error on own states)")
+    for name, c in curves.items():
+        print(f"  {name:14s}" + ", ".join(f"{n}: {s:.2f} ({e:.2f})" for n, s, e in
+                                         zip(c["labels"], c["success"], c["onpolicy_mse"], strict=True)))
     print(f"  labels to {cfg.target:.0%} of the expert: " + ", ".join(
-        f"{k} {'not reached' if v is None else v}" for k, v in reached.items()) + f"; saved {png}")
+        f"{k} {'not reached' if summary[f'{k}_labels_to_target'] is None else summary[f'{k}_labels_to_target']}"
+        for k in curves) + f"; saved {png}")
     return summary
 
 

@@ -35,21 +35,27 @@ def test_recipe_runs_at_a_tiny_budget(tmp_path, capsys):
     assert RECIPES["dagger-pointmaze"][0] == "rlblocks.recipes.dagger_pointmaze"
     out = tmp_path / "run"
     s = dagger_pointmaze.main(["--out-dir", str(out), "--bc-demos", "1,2", "--rounds", "2", "--frames-per-round",
-                               "20", "--prefix", "10", "--ablation-every", "1", "--bc-steps", "20", "--train-steps",
-                               "10", "--batch-size", "32", "--hidden", "16", "--eval-episodes", "4",
-                               "--max-steps", "60"])
-    assert 0.0 <= s["expert_success"] <= 1.0
+                               "20", "--prefix", "10", "--ablation-every", "1", "--bc-steps", "20", "--bc-epochs",
+                               "0", "--train-steps", "10", "--batch-size", "32", "--hidden", "16", "--eval-episodes",
+                               "4", "--max-steps", "60", "--start-cell", "6,6", "--heldout-demos", "2"])
+    assert s["expert_success"] == 1.0  # one cell from start to goal: the expert makes it in 60 steps
     assert s["bc"]["demos"] == [1, 2] and s["bc"]["labels"][0] < s["bc"]["labels"][1] <= 120
     first = s["dagger"]["labels"][0]
     assert s["dagger"]["labels"] == [first, first + 20, first + 40]  # round 0 (1 demo) then 20 labels a round
     # the ablation: 10-frame prefixes of as many demos as it takes to reach DAgger's label counts
     assert all(d <= a < d + 10 for a, d in zip(s["prefix"]["labels"], s["dagger"]["labels"][1:], strict=True))
     assert len(s["prefix"]["labels"]) == 2 and s["prefix"]["demos"][0] >= (first + 20) // 10
-    assert all(0.0 <= x <= 1.0 for c in ("bc", "dagger", "prefix") for x in s[c]["success"])
+    assert all(0.0 <= x <= 1.0 for c in ("bc", "dagger", "expert_rounds", "prefix") for x in s[c]["success"])
+    # the expert-driven ablation runs DAgger's loop: the same label counts, round by round
+    assert s["expert_rounds"]["labels"] == s["dagger"]["labels"][1:]
+    assert len(s["bc"]["heldout_mse"]) == 2 and len(s["dagger"]["onpolicy_mse"]) == 3
+    assert all(x >= 0.0 for c in ("bc", "dagger") for x in s[c]["onpolicy_mse"] + s[c]["heldout_mse"])
     with (out / "metrics.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert [r["bc/success_rate"] != "" for r in rows].count(True) == 2
     assert [r["dagger/success_rate"] != "" for r in rows].count(True) == 3
+    assert [r["expert_rounds/success_rate"] != "" for r in rows].count(True) == 2
+    assert [r["bc/onpolicy_mse"] != "" for r in rows].count(True) == 2
     assert (out / "success_vs_labels.png").stat().st_size > 5_000
     assert "labels to 95% of the expert" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="overwrite"):  # the run folder is guarded
@@ -91,3 +97,64 @@ def test_goal_cell_fixes_every_goal_in_that_cell_and_rejects_walls():
     assert dagger_pointmaze.maze_kwargs("PointMaze_Medium-v3", "") == {}
     with pytest.raises(SystemExit, match="not a free cell"):
         dagger_pointmaze.maze_kwargs("PointMaze_Medium-v3", "0,0")
+
+
+def test_start_cell_fixes_every_start_in_that_cell():
+    from rlblocks.envs.goal_env import make_goal_env
+
+    maze = dagger_pointmaze.maze_kwargs("PointMaze_Medium-v3", "6,5", "1,1")
+    assert maze["maze_map"][1][1] == "r" and maze["maze_map"][6][5] == "g"
+    env = make_goal_env("PointMaze_Medium-v3", seed=0, **maze)
+    inner = env.base_env._env.unwrapped.maze
+    scale = inner.maze_size_scaling
+    for _ in range(10):
+        td = env.reset()
+        for at, cell in ((slice(0, 2), (1, 1)), (slice(4, 6), (6, 5))):
+            centre = torch.as_tensor(inner.cell_rowcol_to_xy(cell), dtype=td["observation"].dtype)
+            assert (td["observation"][at] - centre).abs().max() <= 0.25 * scale + 1e-6
+    with pytest.raises(SystemExit, match="already the goal cell"):
+        dagger_pointmaze.maze_kwargs("PointMaze_Medium-v3", "6,5", "6,5")
+    with pytest.raises(SystemExit, match="needs a --goal-cell"):
+        dagger_pointmaze.maze_kwargs("PointMaze_Medium-v3", "", "1,1")
+    with pytest.raises(SystemExit, match="--start-cell 0,3: not a free cell"):
+        dagger_pointmaze.maze_kwargs("PointMaze_Medium-v3", "6,5", "0,3")
+
+
+def test_rollout_score_measures_the_action_error_on_the_policys_own_states():
+    from tensordict.nn import TensorDictModule
+
+    from rlblocks.imitation import pointmaze_expert
+
+    maze = dagger_pointmaze.maze_kwargs("PointMaze_Medium-v3", "6,5", "6,6")
+    env = dagger_pointmaze.make_batched_maze_env("PointMaze_Medium-v3", 3, seed=0, max_steps=80, **maze)
+    expert = pointmaze_expert(maze["maze_map"])
+    got = dagger_pointmaze.rollout_score(env, expert, expert, 80)
+    assert got == {"success": 1.0, "action_mse": 0.0}
+    offset = torch.tensor([0.1, -0.2])  # the expert's action shifted: error 0.1^2 + 0.2^2 on every visited state
+
+    class Shifted(torch.nn.Module):
+        def forward(self, obs):
+            return expert.module(obs) + offset
+
+    got = dagger_pointmaze.rollout_score(env, TensorDictModule(Shifted(), ["observation"], ["action"]), expert, 80)
+    assert got["action_mse"] == pytest.approx(0.05, rel=1e-4)
+    env.close()
+
+
+def test_fit_steps_and_lr_phases(monkeypatch):
+    import rlblocks.imitation
+
+    assert dagger_pointmaze.fit_steps(1000, steps=10, epochs=5, batch_size=100) == 50
+    assert dagger_pointmaze.fit_steps(100, steps=10, epochs=5, batch_size=100) == 10
+    calls = []
+
+    def spy(actor, buffer, *, steps, optimizer, batch_size, progress):
+        calls.append((steps, optimizer.param_groups[0]["lr"]))
+        return {"loss": torch.full((steps,), float(len(calls)))}
+
+    monkeypatch.setattr(rlblocks.imitation, "train_bc", spy)
+    actor = dagger_pointmaze.make_actor(6, 2, 8)
+    loss = dagger_pointmaze.train_phases(actor, None, 7, lr=0.9, phases=3, batch_size=4)
+    assert [n for n, _ in calls] == [3, 2, 2]
+    assert [lr for _, lr in calls] == pytest.approx([0.9, 0.3, 0.1])
+    assert loss == 3.0  # the mean over the last 10% of the steps: the last phase's
