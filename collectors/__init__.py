@@ -6,13 +6,14 @@ from .bonus_transforms import BonusRelabel, IntrinsicBonus
 from .build import make_collector, reseed_collector
 from .dagger import ExpertRelabel
 from .learned_reward import LearnedReward
-from .vector_gym_env import VectorGymEnv
+from .vector_gym_env import VectorGymCollector, VectorGymEnv
 
 __all__ = [
     "BonusRelabel",
     "IntrinsicBonus",
     "ExpertRelabel",
     "LearnedReward",
+    "VectorGymCollector",
     "VectorGymEnv",
     "make_collector",
     "reseed_collector",

@@ -2,7 +2,9 @@
 
 :func:`make_collector` is TorchRL's ``Collector(backend=...)`` with the settings the recipes need:
 
-* ``"direct"``: one ``Collector`` in this process (``workers`` must be 1);
+* ``"direct"``: one ``Collector`` in this process (``workers`` must be 1); for a plain
+  :class:`~rlblocks.collectors.VectorGymEnv` and a :class:`~rlblocks.modules.GaussianSampler` (the on-policy recipes),
+  :class:`~rlblocks.collectors.vector_gym_env.VectorGymCollector`: the same batches at ~0.4x the CPU time;
 * ``"process"``: a ``MultiSyncCollector`` over ``workers`` processes of this machine, new weights shared through
   ``SharedMemWeightSyncScheme(atomic=True)`` (a worker never sees a half-written mix);
 * ``"ray"``: a ``RayCollector`` over ``workers`` Ray actors (``sync=True``), on a local Ray or on the cluster that
@@ -23,6 +25,8 @@ from collections.abc import Callable, Iterator, Mapping
 
 import numpy as np
 import torch
+
+from rlblocks.collectors.vector_gym_env import VectorGymCollector
 
 __all__ = ["BACKENDS", "RAY_INSTALL", "make_collector", "reseed_collector", "check_backend", "keep_rng_state"]
 
@@ -109,8 +113,15 @@ def make_collector(
     common = dict(frames_per_batch=frames_per_batch, total_frames=total_frames, device=device, **collector_kwargs)
     with keep_rng_state():  # building and seeding draws nothing from the global generators (exact --resume)
         if backend == "direct":
-            # the recipes' policies are feed-forward: no InitTracker/primer to register (TorchRL 0.15 warns otherwise)
-            collector = Collector(make_env(), policy, **{"auto_register_policy_transforms": False, **common})
+            env = make_env()
+            if not collector_kwargs and torch.device(device).type == "cpu" and VectorGymCollector.applies(
+                env, policy, frames_per_batch=frames_per_batch, total_frames=total_frames
+            ):  # Collector's own batches at ~0.4x its CPU time (VectorGymCollector's docstring has the figures)
+                collector = VectorGymCollector(env, policy, frames_per_batch=frames_per_batch,
+                                               total_frames=total_frames)
+            else:
+                # the recipes' policies are feed-forward: no InitTracker/primer to register (TorchRL 0.15 warns else)
+                collector = Collector(env, policy, **{"auto_register_policy_transforms": False, **common})
         elif backend == "process":
             if isinstance(policy, torch.nn.Module) and "weight_sync_schemes" not in common:
                 from torchrl.weight_update import SharedMemWeightSyncScheme

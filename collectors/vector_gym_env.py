@@ -26,7 +26,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-__all__ = ["VectorGymEnv"]
+__all__ = ["VectorGymCollector", "VectorGymEnv"]
 
 
 class VectorGymEnv(EnvBase):
@@ -102,21 +102,29 @@ class VectorGymEnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None if tensordict is None else tensordict.get("_reset", None)
         which = range(len(self._envs)) if mask is None else np.flatnonzero(mask.reshape(-1).cpu().numpy())
-        for i in which:
-            self._obs[i] = self._envs[i].reset()[0]
-            self._return[i] = 0.0
+        self._reset_copies(which)
         no = np.zeros(self.batch_size[0], dtype=bool)
         return self._out(done=no, terminated=no, truncated=no)
 
+    def _reset_copies(self, which) -> None:
+        for i in which:
+            self._obs[i] = self._envs[i].reset()[0]
+            self._return[i] = 0.0
+
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").detach().cpu().numpy()
+        terminated, truncated = self._step_arrays(tensordict.get("action").detach().cpu().numpy())
+        return self._out(reward=self._reward, done=terminated | truncated, terminated=terminated, truncated=truncated)
+
+    def _step_arrays(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Step every copy with ``action`` (clipped first where ``clip_actions``), in place into ``_obs``,
+        ``_reward``, ``_return``; returns ``(terminated, truncated)`` (arrays that the next step overwrites)."""
         if self._low is not None:
             action = np.clip(action, self._low, self._high)
         obs, reward, terminated, truncated = self._obs, self._reward, self._terminated, self._truncated
         for i, env in enumerate(self._envs):
             obs[i], reward[i], terminated[i], truncated[i], _ = env.step(action[i])
         self._return += reward
-        return self._out(reward=reward, done=terminated | truncated, terminated=terminated, truncated=truncated)
+        return terminated, truncated
 
     def _set_seed(self, seed: int | None) -> None:
         for i, env in enumerate(self._envs):  # copy i gets seed + i (Gymnasium's vector convention)
@@ -127,3 +135,124 @@ class VectorGymEnv(EnvBase):
         for env in self._envs:
             env.close()
         super().close(raise_if_closed=raise_if_closed)
+
+
+class VectorGymCollector:
+    """TorchRL ``Collector``'s batches for a :class:`VectorGymEnv` and a plain-tensor
+    :class:`~rlblocks.modules.GaussianSampler`, from a loop that writes straight into preallocated arrays.
+
+    Why not TorchRL's ``Collector`` here (the project uses what TorchRL ships unless ours is measurably better):
+    on Pendulum-v1 with 8 copies, a 1024-frame batch took 71-79 ms of CPU in ``Collector`` against 12 ms for the
+    1024 raw Gymnasium steps (15 ms through Gymnasium's ``SyncVectorEnv``): ``EnvBase.step`` and
+    ``step_and_maybe_reset`` add ~18 ms, the sampler on TensorDicts ~8 ms, and the collector's per-step bookkeeping
+    (carrier updates, per-step TensorDicts and their stack, trajectory ids) ~35 ms. This loop collects the same
+    batch in 27-31 ms, 0.39x (one thread, load ~10 on 2 cores; ``bench/RESULTS.md``, issue 18).
+
+    The batch is the one ``Collector(env, sampler, frames_per_batch=..., total_frames=...)`` yields, key for key and
+    bit for bit from the same seed (``tests/collectors/test_vector_gym_env.py``): shape ``[num_envs, T]``, the
+    policy's keys, ``("next", ...)``, ``("collector", "traj_ids")``, the envs that end an episode reset at once (the
+    true final observation kept in ``next``), the same draws from torch's global generator (one ``randn`` per step).
+    :func:`rlblocks.collectors.make_collector` uses it on the ``"direct"`` backend wherever it applies.
+
+    It answers what the recipes call on a collector: iteration, ``set_seed``, ``reset``, ``update_policy_weights_``
+    (a no-op: the sampler reads the actor's own parameters) and ``shutdown``.
+    """
+
+    def __init__(self, env: VectorGymEnv, policy, *, frames_per_batch: int, total_frames: int = -1):
+        if not self.applies(env, policy, frames_per_batch=frames_per_batch, total_frames=total_frames):
+            raise TypeError("VectorGymCollector needs a CPU VectorGymEnv with a Box action space, a GaussianSampler "
+                            "with an MLP actor, and frames_per_batch (and total_frames, unless -1) multiples of "
+                            "num_envs: use torchrl.collectors.Collector otherwise")
+        self.env, self.policy = env, policy
+        self.frames_per_batch, self.total_frames = frames_per_batch, total_frames
+        self.frames = 0
+        self._next_traj = 0
+        self._traj_ids = None
+        self.reset()
+
+    @staticmethod
+    def applies(env, policy, *, frames_per_batch: int, total_frames: int) -> bool:
+        """Whether this loop reproduces ``Collector``'s batches for ``env`` and ``policy`` (else use ``Collector``)."""
+        from rlblocks.modules.gaussian_sampler import GaussianSampler
+
+        if type(env) is not VectorGymEnv or env.device.type != "cpu" or isinstance(env.action_spec, Categorical):
+            return False
+        if not isinstance(policy, GaussianSampler) or policy.mlp is None or policy.in_keys != ["observation"] \
+                or policy.action_key != "action":
+            return False
+        n = env.batch_size[0]
+        return frames_per_batch > 0 and frames_per_batch % n == 0 and (total_frames < 0 or total_frames %
+                                                                       frames_per_batch == 0)
+
+    def set_seed(self, seed: int | None, static_seed: bool = False) -> int | None:
+        """Seed the envs as ``Collector.set_seed`` does (copy ``i`` gets ``seed + i``); the next seed."""
+        return self.env.set_seed(seed, static_seed=static_seed)
+
+    def reset(self) -> None:
+        """Restart every copy (a new episode and trajectory id each), as ``Collector.reset`` does."""
+        self.env._reset_copies(range(self.env.batch_size[0]))
+        n = self.env.batch_size[0]
+        self._traj_ids = np.arange(self._next_traj, self._next_traj + n)
+        self._next_traj += n
+
+    def update_policy_weights_(self, *args, **kwargs) -> None:
+        """Nothing to do: the sampler reads the actor's own parameters in this process."""
+
+    def shutdown(self, *args, **kwargs) -> None:
+        self.env.close(raise_if_closed=False)
+
+    def __iter__(self):
+        while self.total_frames < 0 or self.frames < self.total_frames:
+            batch = self.rollout()
+            self.frames += batch.numel()
+            yield batch
+
+    @torch.no_grad()
+    def rollout(self) -> TensorDict:
+        """One ``[num_envs, frames_per_batch / num_envs]`` batch."""
+        env, policy = self.env, self.policy
+        n = env.batch_size[0]
+        steps = self.frames_per_batch // n
+        obs_shape = env._obs.shape[1:]
+        obs = np.empty((steps, n, *obs_shape), np.float32)
+        next_obs = np.empty_like(obs)
+        ret, next_ret, reward = (np.empty((steps, n), np.float32) for _ in range(3))
+        terminated, truncated = np.empty((steps, n), bool), np.empty((steps, n), bool)
+        traj = np.empty((steps, n), np.int64)
+        locs, scales, actions, log_probs = [], [], [], []
+        for t in range(steps):
+            obs[t] = env._obs
+            ret[t] = env._return
+            traj[t] = self._traj_ids
+            loc, scale, action, log_prob = policy.sample(torch.from_numpy(obs[t]))
+            locs.append(loc), scales.append(scale), actions.append(action), log_probs.append(log_prob)
+            term, trunc = env._step_arrays(action.numpy())
+            next_obs[t], reward[t], next_ret[t], terminated[t], truncated[t] = env._obs, env._reward, env._return, \
+                term, trunc
+            done = np.flatnonzero(term | trunc)
+            if done.size:
+                env._reset_copies(done)
+                self._traj_ids = self._traj_ids.copy()
+                self._traj_ids[done] = np.arange(self._next_traj, self._next_traj + done.size)
+                self._next_traj += done.size
+
+        def batch_first(a: np.ndarray, flag: bool = False) -> torch.Tensor:
+            x = torch.from_numpy(np.ascontiguousarray(a.swapaxes(0, 1)))
+            return x.unsqueeze(-1) if flag else x
+
+        done = terminated | truncated
+        no = torch.zeros(n, steps, 1, dtype=torch.bool)
+        shape = torch.Size([n, steps])
+        return TensorDict({
+            "observation": batch_first(obs), "episode_reward": batch_first(ret, True),
+            policy.loc_key: torch.stack(locs, 1), policy.scale_key: torch.stack(scales, 1),
+            "action": torch.stack(actions, 1),
+            **({policy.log_prob_key: torch.stack(log_probs, 1)} if policy.log_prob_key is not None else {}),
+            "done": no, "terminated": no.clone(), "truncated": no.clone(),
+            "collector": TensorDict({"traj_ids": batch_first(traj)}, shape),
+            "next": TensorDict({
+                "observation": batch_first(next_obs), "episode_reward": batch_first(next_ret, True),
+                "reward": batch_first(reward, True), "done": batch_first(done, True),
+                "terminated": batch_first(terminated, True), "truncated": batch_first(truncated, True),
+            }, shape),
+        }, shape)

@@ -146,24 +146,40 @@ class GaussianSampler(TensorDictModuleBase):
         if self.log_prob_key is not None:
             self.out_keys.append(self.log_prob_key)
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def sample(self, obs: Tensor, mean: bool = False) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``(loc, scale, action, log_prob)`` for the observations ``obs`` on plain tensors (``mean``: the action is
+        ``loc``), drawing ``eps`` as :meth:`forward` does. Only where ``self.mlp`` is set (the plain-tensor path);
+        else a TypeError."""
         if self.mlp is None:
-            self.params_module(tensordict)
-            loc, scale = tensordict.get(self.loc_key), tensordict.get(self.scale_key)
-        else:  # AddStateIndependentNormalScale's exp(log_std).clamp_min(scale_lb), broadcast to loc's shape
-            loc = self.mlp.forward(tensordict.get(self.in_keys[0]))[0]
-            tail = self.mlp.tail
-            scale = tail.state_independent_scale.exp().clamp_min(tail.scale_lb).expand_as(loc).clone()
-            tensordict.set(self.loc_key, loc)
-            tensordict.set(self.scale_key, scale)
-        if exploration_type() in _MEAN_TYPES:
+            raise TypeError("GaussianSampler.sample needs an MLP actor with AddStateIndependentNormalScale (exp): "
+                            "call the sampler on a TensorDict instead")
+        loc = self.mlp.forward(obs)[0]
+        tail = self.mlp.tail  # AddStateIndependentNormalScale's exp(log_std).clamp_min(scale_lb), broadcast to loc
+        scale = tail.state_independent_scale.exp().clamp_min(tail.scale_lb).expand_as(loc).clone()
+        return (loc, scale, *self._draw(loc, scale, mean))
+
+    @staticmethod
+    def _draw(loc: Tensor, scale: Tensor, mean: bool) -> tuple[Tensor, Tensor]:
+        if mean:
             eps, action = torch.zeros_like(loc), loc
         else:
             eps = torch.randn_like(loc)
             action = loc + scale * eps
+        log_prob = (-0.5 * eps.square() - scale.log()).sum(-1) - _HALF_LOG_2PI * loc.shape[-1]
+        return action, log_prob
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        mean = exploration_type() in _MEAN_TYPES
+        if self.mlp is None:
+            self.params_module(tensordict)
+            loc, scale = tensordict.get(self.loc_key), tensordict.get(self.scale_key)
+            action, log_prob = self._draw(loc, scale, mean)
+        else:
+            loc, scale, action, log_prob = self.sample(tensordict.get(self.in_keys[0]), mean)
+            tensordict.set(self.loc_key, loc)
+            tensordict.set(self.scale_key, scale)
         tensordict.set(self.action_key, action)
         if self.log_prob_key is not None:
-            log_prob = (-0.5 * eps.square() - scale.log()).sum(-1) - _HALF_LOG_2PI * loc.shape[-1]
             tensordict.set(self.log_prob_key, log_prob)
         return tensordict
 
