@@ -15,6 +15,10 @@ to features ``[*B, F]``: a stack of ReLU convolutions, then either
 :class:`ImageStateMLP` is ``tanh(MLP(concat(encoder(image), state)))``: wrap it as
 ``TensorDictModule(net, in_keys=["pixels", "observation"], out_keys=["action"])``. Both take any leading batch dims
 (a rollout's ``[T]``, a batch's ``[B]``, ``[B, T]``, or none) and run on the device of their parameters.
+
+:class:`RandomShift` is DrQ's image augmentation (Kostrikov, Yarats & Fergus 2021, "Image Augmentation Is All You
+Need"; Yarats et al. 2022, DrQ-v2): pad by ``pad`` pixels (replicating the border) and crop back at an independent
+random integer offset per image, for the training batches only.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-__all__ = ["ConvEncoder", "ImageStateMLP", "SpatialSoftmax"]
+__all__ = ["ConvEncoder", "ImageStateMLP", "RandomShift", "SpatialSoftmax"]
 
 _HEADS = ("spatial_softmax", "flatten")
 
@@ -159,3 +163,39 @@ class ImageStateMLP(nn.Module):
                                  f"[*B, C, H, W] with B = {tuple(features.shape[:-1])}; got {got}")
             features = torch.cat([features, state.to(features.dtype)], -1)
         return self.mlp(features)
+
+
+class RandomShift(nn.Module):
+    """DrQ's random shift: ``[*B, C, H, W] -> [*B, C, H, W]``, each image padded by ``pad`` pixels on every side
+    (the border replicated) and cropped back to ``H x W`` at offsets ``(dy, dx)`` drawn uniformly from
+    ``{0, ..., 2 pad}`` (so it moves by ``pad - dy`` rows and ``pad - dx`` columns). ``pad=0`` returns the input.
+
+    Args:
+        pad: the largest shift in pixels (DrQ: 4 for 84 x 84 images).
+        generator: the ``torch.Generator`` for the offsets (default: torch's global one).
+
+    Apply it to training batches only (e.g. as a replay-buffer transform), never in the policy that acts.
+    """
+
+    def __init__(self, pad: int, *, generator: torch.Generator | None = None):
+        super().__init__()
+        if int(pad) != pad or pad < 0:
+            raise ValueError(f"pad must be a non-negative integer number of pixels; got {pad}")
+        self.pad, self.generator = int(pad), generator
+
+    def forward(self, image: Tensor) -> Tensor:
+        if not image.is_floating_point() or image.ndim < 3:
+            raise ValueError(f"RandomShift takes float images [*B, C, H, W]; got {image.dtype} {tuple(image.shape)}")
+        if self.pad == 0:
+            return image
+        *lead, c, h, w = image.shape
+        x = image.reshape(-1, c, h, w)
+        n, p = x.shape[0], self.pad
+        padded = nn.functional.pad(x, (p, p, p, p), mode="replicate")
+        gen_device = self.generator.device if self.generator is not None else "cpu"
+        offsets = torch.randint(0, 2 * p + 1, (2, n), generator=self.generator, device=gen_device).to(image.device)
+        rows = (offsets[0, :, None] + torch.arange(h, device=image.device)).reshape(n, 1, h, 1)
+        cols = (offsets[1, :, None] + torch.arange(w, device=image.device)).reshape(n, 1, 1, w)
+        batch = torch.arange(n, device=image.device).reshape(n, 1, 1, 1)
+        chans = torch.arange(c, device=image.device).reshape(1, c, 1, 1)
+        return padded[batch, chans, rows, cols].reshape(*lead, c, h, w)

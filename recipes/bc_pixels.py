@@ -5,18 +5,20 @@ position and velocity (4 dims, ``observation.state``), without the goal; the goa
 render (``observation.image``, ``--image-size`` pixels square). The scripted expert (``pointmaze_expert``, which
 reads the goal) is rolled out with rendering on and recorded with ``record`` (``LeRobotWriter``: the frames as an
 h264 video feature); ``load_lerobot`` reads the dataset back and decodes the video frames of each sampled batch.
-Two actors are fitted by BC (``train_bc``, MSE): the pixel actor ``tanh(MLP(concat(ConvEncoder(image), state)))``
-(a spatial-softmax CNN, ``rlblocks.modules.conv_encoder``) and, as the ablation, the same MLP on the state alone.
-The expert and the pixel actor are evaluated in the rendering env (the actor from the rendered frames), the
-no-image actor in the same env without rendering; all three on the same ``--eval-episodes`` start/goal pairs.
+Two actors are fitted by BC (``train_bc``, MSE, Adam with a cosine-decayed learning rate): the pixel actor
+``tanh(MLP(concat(ConvEncoder(image), state)))`` (a spatial-softmax CNN, ``rlblocks.modules.conv_encoder``; optional
+DrQ random shifts of its training images, ``--shift``) and, as the ablation, the same MLP on the state alone.
+The pixel actor is evaluated in the rendering env (from the rendered frames), the expert and the no-image actor in
+the same env without rendering; all three on the same ``--eval-episodes`` start/goal pairs.
 Rendering is headless MuJoCo: ``MUJOCO_GL=egl`` unless the user set it (needs the system EGL and Mesa libraries,
 e.g. ``apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri``).
 
-    rlblocks run bc-pixels --record-episodes 100 --steps 3000 --eval-episodes 100
+    rlblocks run bc-pixels --record-episodes 300 --steps 4000 --lr-schedule cosine --eval-episodes 100
 """
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from dataclasses import dataclass
@@ -38,6 +40,8 @@ RECORD_KEY_MAP = {"observation.state": "observation", "observation.image": "pixe
 KEY_MAP = {"observation.state": "observation", "observation.image": "pixels"}
 STATE_DIM = 4  # PointMaze's observation: ball position (2) and velocity (2); the goal is not in it
 TASK = "roll the ball to the red goal"
+#: MuJoCo's offscreen multisamples and shadow-map size for the rendered frames (PointMaze's model: 4 and 2048)
+RENDER_QUALITY = (0, 256)
 
 
 def _pointmaze(env_id: str) -> str:
@@ -62,14 +66,18 @@ class Config:
     env: str = flag("PointMaze_Open-v3", "a PointMaze id (random start and goal cells)", check=_pointmaze)
     dataset: str = flag("", "LeRobot folder with an observation.image video (default OUT_DIR/demos, recorded if "
                             "missing)")
-    record_episodes: int = flag(100, "expert episodes to record when the dataset is missing", range="[1, inf)")
+    record_episodes: int = flag(300, "expert episodes to record when the dataset is missing", range="[1, inf)")
     noise: float = flag(0.1, "expert action noise (std) when recording", range="[0, inf)")
     image_size: int = flag(64, "rendered image height and width, in pixels", range="[16, 512]")
     camera_distance: float = flag(7.0, "top-down camera distance (7 frames the open maze's 5 x 3 free cells)",
                                   range="(0, inf)")
-    steps: int = flag(3000, "gradient steps of each actor", range="[1, inf)", shapes_run=False)
+    steps: int = flag(4000, "gradient steps of each actor", range="[1, inf)", shapes_run=False)
     batch_size: int = flag(64, "frames per gradient step", range="[1, inf)")
-    lr: float = flag(1e-3, "Adam learning rate", range="(0, inf)")
+    lr: float = flag(1e-3, "Adam learning rate (the start of the schedule)", range="(0, inf)")
+    lr_schedule: str = flag("cosine", "constant, or cosine: decayed to 0 over --steps (set per --log-every chunk)",
+                            choices=("constant", "cosine"))
+    shift: int = flag(0, "random-shift augmentation of the pixel actor's training images (DrQ): the largest shift in "
+                         "pixels (0: none)", range="[0, 32]")
     hidden: int = flag(256, "width of the two hidden layers of both actors", range="[1, inf)")
     channels: str = flag("16,32,32", "output channels of the CNN's convolutions (kernels 5, 3, 3, ...; strides 2, "
                                      "2, 1, ...)", check=_layers)
@@ -143,7 +151,11 @@ def make_pixel_env(env_id: str, *, image_size: int, camera_distance: float, max_
     kwargs = {"render_mode": "rgb_array", "width": image_size, "height": image_size} if render else {}
     raw = gym.make(env_id, continuing_task=False, max_episode_steps=max_steps, **kwargs)
     if render:
-        raw.unwrapped.point_env.mujoco_renderer.default_cam_config = top_down_camera(camera_distance)
+        point = raw.unwrapped.point_env
+        point.mujoco_renderer.default_cam_config = top_down_camera(camera_distance)
+        # before the first render makes the GL context: no multisampling, a small shadow map (software GL then
+        # renders a 64 x 64 frame in ~1.6 ms instead of 7-17 ms; the marker and the ball stay as sharp)
+        point.model.vis.quality.offsamples, point.model.vis.quality.shadowsize = RENDER_QUALITY
         raw = AddRenderObservation(current_context_render(raw), render_only=False, render_key="pixels")
     base = GymWrapper(raw, device=device)
     base.set_info_dict_reader(SuccessReader("success"))
@@ -223,6 +235,29 @@ def make_pixel_actor(cfg: Config, act_dim: int):
     return TensorDictModule(net, in_keys=["pixels", "observation"], out_keys=["action"]).to(cfg.device)
 
 
+class ShiftedBCLoss(torch.nn.Module):
+    """``BCLoss(actor)`` on the batch with its ``pixels`` randomly shifted (:class:`RandomShift`, DrQ); the sampled
+    batch itself is left as it was."""
+
+    def __init__(self, actor, pad: int):
+        super().__init__()
+        from rlblocks.imitation import BCLoss
+        from rlblocks.modules.conv_encoder import RandomShift
+
+        self.bc, self.shift = BCLoss(actor), RandomShift(pad)
+
+    def forward(self, batch):
+        return self.bc(batch.clone(False).set("pixels", self.shift(batch["pixels"])))
+
+
+def scheduled_lr(cfg: Config, done: int) -> float:
+    """The learning rate of the chunk that starts after ``done`` steps: ``lr``, or
+    ``lr * (1 + cos(pi * done / steps)) / 2`` for ``lr_schedule="cosine"`` (Loshchilov & Hutter 2017, no restarts)."""
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(done, cfg.steps) / cfg.steps))
+
+
 def plot_summary(rates: dict, counts: dict, frames, curves: dict, path: Path, *, title: str) -> Path:
     """Success bars (expert / pixel BC / no-image BC, the 80%-of-expert line), the BC losses, and a few recorded
     frames (decoded from the dataset's video); written to a temporary name and renamed into place."""
@@ -257,7 +292,7 @@ def plot_summary(rates: dict, counts: dict, frames, curves: dict, path: Path, *,
         ax = fig.add_subplot(grid[k // 2, 2 + k % 2])
         ax.imshow(image.permute(1, 2, 0).clamp(0, 1).numpy())
         ax.set_xticks([]), ax.set_yticks([])
-        ax.set_title(f"demo {k}, frame 0", fontsize=7)
+        ax.set_title(f"demo {k}, frame 0 (goal: red)", fontsize=7)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -288,8 +323,12 @@ def main(argv=None, prog: str = "bc-pixels", defaults: dict | None = None) -> di
     if not present:
         print(f"no LeRobot dataset at {root}: recording {cfg.record_episodes} expert episodes with "
               f"{cfg.image_size}x{cfg.image_size} video there")
+        record_start = time.perf_counter()
         record_pixel_demos(root, cfg)
         run.note_recording(root, settings)
+        record_seconds = time.perf_counter() - record_start
+    else:
+        record_seconds = 0.0
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)  # after a recording (which seeds on its own): the same run with or without one
@@ -319,14 +358,25 @@ def main(argv=None, prog: str = "bc-pixels", defaults: dict | None = None) -> di
         save_checkpoint(run.checkpoint, modules=actors, optimizers=optims, frames=sum(done.values()),
                         extra={"done": done, "curves": curves, "csv_rows": run.csv_rows(logs)})
 
+    # where training time goes: decoding a batch's frames from the mp4 (10 random batches, indexed without the
+    # prefetching threads) against a whole step
+    decode_start = time.perf_counter()
+    for _ in range(10):
+        video[torch.randint(len(video), (cfg.batch_size,))]
+    decode_seconds = (time.perf_counter() - decode_start) / 10
+    step_seconds = {}
+    losses = {"pixels": ShiftedBCLoss(actors["pixels"], cfg.shift) if cfg.shift else None, "state": None}
     start = time.perf_counter()
     chunks = 0
     for name in ("pixels", "state"):
+        actor_start, actor_from = time.perf_counter(), done[name]
         with tqdm(total=cfg.steps, initial=min(done[name], cfg.steps), desc=f"{prog} [{name}]", unit="step") as bar:
             while done[name] < cfg.steps:  # train_bc in chunks of log_every steps: one logged row per chunk
                 chunk = min(cfg.log_every, cfg.steps - done[name])
+                for group in optims[name].param_groups:
+                    group["lr"] = scheduled_lr(cfg, done[name])
                 m = train_bc(actors[name], data[name], steps=chunk, optimizer=optims[name],
-                             batch_size=cfg.batch_size, progress=False)
+                             batch_size=cfg.batch_size, loss_module=losses[name], progress=False)
                 done[name] += chunk
                 loss = m["loss"].mean().item()
                 curves[name][0].append(done[name])
@@ -337,20 +387,24 @@ def main(argv=None, prog: str = "bc-pixels", defaults: dict | None = None) -> di
                 chunks += 1
                 if chunks % cfg.checkpoint_every == 0 and done[name] < cfg.steps:
                     checkpoint()
+        if done[name] > actor_from:
+            step_seconds[name] = (time.perf_counter() - actor_start) / (done[name] - actor_from)
     checkpoint()
     train_seconds = time.perf_counter() - start
 
-    summary = {"demos": n_demos, "frames": len(video), "train_seconds": train_seconds,
+    summary = {"demos": n_demos, "frames": len(video), "record_seconds": record_seconds, "train_seconds": train_seconds,
+               "decode_seconds_per_batch": decode_seconds, "step_seconds": step_seconds,
                "final_loss_pixels": curves["pixels"][1][-1], "final_loss_state": curves["state"][1][-1]}
     rates, counts = {}, {}
     if cfg.eval_episodes:
         env = make_pixel_env(cfg.env, image_size=cfg.image_size, camera_distance=cfg.camera_distance,
                              max_steps=cfg.max_steps, device=cfg.device)
-        # the no-image actor reads no pixels: it runs in the same env without rendering (5x faster), on the same
+        # the expert and the no-image actor read no pixels: they run in the same env without rendering, on the same
         # start/goal pairs (rendering draws no random numbers)
         blind = make_pixel_env(cfg.env, image_size=cfg.image_size, camera_distance=cfg.camera_distance,
                                max_steps=cfg.max_steps, device=cfg.device, render=False)
-        policies = {"expert": (env, pointmaze_expert(env, observation_key="expert_observation").to(cfg.device)),
+        eval_start = time.perf_counter()
+        policies = {"expert": (blind, pointmaze_expert(env, observation_key="expert_observation").to(cfg.device)),
                     "pixel BC": (env, actors["pixels"]), "no-image BC": (blind, actors["state"])}
         for label, (where, policy) in tqdm(policies.items(), desc=f"{prog} [eval]", unit="policy"):
             where.set_seed(cfg.seed + 1)  # every policy meets the same start/goal pairs
@@ -359,6 +413,7 @@ def main(argv=None, prog: str = "bc-pixels", defaults: dict | None = None) -> di
             rates[label], counts[label] = wins / cfg.eval_episodes, f"{wins}/{cfg.eval_episodes}"
         env.close()
         blind.close()
+        summary["eval_seconds"] = time.perf_counter() - eval_start
         key = {"expert": "expert", "pixel BC": "pixel_bc", "no-image BC": "no_image_bc"}
         summary.update({f"{key[k]}_success_rate": v for k, v in rates.items()})
         table.log(cfg.steps, {f"{key[k]}/success_rate": v for k, v in rates.items()})
@@ -368,8 +423,11 @@ def main(argv=None, prog: str = "bc-pixels", defaults: dict | None = None) -> di
                        title=f"{cfg.env}: BC from {n_demos} demos; the state lacks the goal, the image shows it")
     summary["png"] = str(png)
     result = "; ".join(f"{k} {v:.0%} ({counts[k]})" for k, v in rates.items())
-    print(f"{prog}: trained {cfg.steps} steps per actor ({train_seconds:.0f} s)" + (f"; success {result}" if rates
-                                                                                     else "")
+    timing = ", ".join(f"{n} {t * 1e3:.0f} ms/step" for n, t in step_seconds.items())
+    recorded = f"recorded {n_demos} demos in {record_seconds:.0f} s; " if record_seconds else ""
+    evaluated = f" ({summary['eval_seconds']:.0f} s)" if rates else ""
+    print(f"{prog}: {recorded}trained {cfg.steps} steps per actor ({train_seconds:.0f} s: {timing}; decoding a "
+          f"batch {decode_seconds * 1e3:.0f} ms)" + (f"; success {result}{evaluated}" if rates else "")
           + f"; saved {table.path}, {png}, {run.checkpoint}")
     return summary
 

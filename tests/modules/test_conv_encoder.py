@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
-from rlblocks.modules.conv_encoder import ConvEncoder, ImageStateMLP, SpatialSoftmax
+from rlblocks.modules.conv_encoder import ConvEncoder, ImageStateMLP, RandomShift, SpatialSoftmax
 
 
 def test_spatial_softmax_finds_a_hot_pixel():
@@ -87,3 +87,37 @@ def test_image_state_mlp_as_a_tensordict_module_trains_the_encoder():
         net(td["pixels"])
     image_only = ImageStateMLP(ConvEncoder(3, channels=(4,), kernel_sizes=(3,), strides=(1,)), 0, 3)
     assert image_only(torch.rand(2, 3, 6, 6)).shape == (2, 3)
+
+
+def test_random_shift_moves_each_image_by_its_own_offset_within_pad():
+    # a hot pixel in the middle of each image lands pad - dy rows and pad - dx columns away, |shift| <= pad, and
+    # over many images every offset in {-pad..pad} shows up in both axes
+    pad, n = 2, 400
+    images = torch.zeros(n, 3, 9, 9)
+    images[:, :, 4, 4] = 1.0
+    out = RandomShift(pad, generator=torch.Generator().manual_seed(0))(images)
+    assert out.shape == images.shape
+    where = out[:, 0].reshape(n, -1).argmax(-1)
+    rows, cols = where // 9 - 4, where % 9 - 4
+    assert out[:, 0].reshape(n, -1).sum(-1).eq(1).all()  # the pixel moved, not lost or smeared
+    assert set(rows.tolist()) == set(cols.tolist()) == set(range(-pad, pad + 1))
+    torch.testing.assert_close(out[:, 1], out[:, 0])  # the channels of an image move together
+    # the same generator seed draws the same offsets: reproducible augmentation
+    again = RandomShift(pad, generator=torch.Generator().manual_seed(0))(images)
+    torch.testing.assert_close(again, out)
+
+
+def test_random_shift_replicates_the_border_and_keeps_leading_dims():
+    image = torch.arange(16.0).reshape(1, 1, 4, 4) / 16
+    out = RandomShift(3, generator=torch.Generator().manual_seed(1))(image.expand(50, 2, 1, 4, 4))
+    assert out.shape == (50, 2, 1, 4, 4)
+    # a shift copies the nearest edge value in: every output value is one of the image's, no zeros padded in
+    assert set(out.unique().tolist()) <= set(image.unique().tolist())
+    assert (out != image).any()
+    torch.testing.assert_close(RandomShift(0)(image), image)  # pad 0: the identity
+    with pytest.raises(ValueError, match="non-negative integer"):
+        RandomShift(-1)
+    with pytest.raises(ValueError, match="non-negative integer"):
+        RandomShift(1.5)
+    with pytest.raises(ValueError, match="float images"):
+        RandomShift(2)(torch.zeros(1, 3, 4, 4, dtype=torch.uint8))

@@ -8,10 +8,12 @@ import os
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from rlblocks.imitation import load_lerobot, pointmaze_expert
 from rlblocks.imitation.demos import record_demos
 from rlblocks.imitation.lerobot import LeRobotWriter
+from rlblocks.modules.conv_encoder import RandomShift
 from rlblocks.recipes import bc_pixels
 from rlblocks.recipes._config import FlagError
 
@@ -140,8 +142,11 @@ def test_recipe_tiny_records_trains_evaluates_and_resumes(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["--record-episodes", "2", "--image-size", "32", "--steps", "20", "--log-every", "10",
             "--batch-size", "16", "--hidden", "16", "--channels", "4,8", "--eval-episodes", "2", "--max-steps", "30",
-            "--prefetch", "0", "--out-dir", str(out)]
+            "--prefetch", "0", "--shift", "2", "--out-dir", str(out)]
     summary = bc_pixels.main(args)
+    # where the time went: a batch's decoding, and a step of each actor (the pixel one decodes, shifts, convolves)
+    assert summary["decode_seconds_per_batch"] > 0 and set(summary["step_seconds"]) == {"pixels", "state"}
+    assert summary["step_seconds"]["pixels"] > summary["step_seconds"]["state"] > 0
     info = load_lerobot(out / "demos", key_map=bc_pixels.KEY_MAP, video=False, progress=False).meta.info
     assert info["features"]["observation.image"]["dtype"] == "video"
     assert info["features"]["observation.image"]["info"]["video.codec"] == "h264"
@@ -161,3 +166,31 @@ def test_recipe_tiny_records_trains_evaluates_and_resumes(tmp_path, capsys):
                               "--resume", "true"])
     rows = list(csv.DictReader((out / "bc-pixels" / "metrics.csv").read_text().splitlines()))
     assert [r["step"] for r in rows] == ["10", "20", "10", "20", "30", "30"] and resumed["demos"] == 2
+
+
+def test_cosine_schedule_decays_to_zero_and_constant_keeps_the_rate():
+    cfg = bc_pixels.Config(lr=2e-3, steps=400)
+    assert [bc_pixels.scheduled_lr(cfg, d) for d in (0, 200, 400, 900)] == pytest.approx([2e-3, 1e-3, 0.0, 0.0])
+    assert bc_pixels.scheduled_lr(cfg, 100) == pytest.approx(1e-3 * (1 + 2 ** -0.5))  # cos(pi / 4)
+    constant = bc_pixels.Config(lr=2e-3, steps=400, lr_schedule="constant")
+    assert bc_pixels.scheduled_lr(constant, 300) == 2e-3
+    with pytest.raises(FlagError, match="argument --lr-schedule: must be one of constant, cosine"):
+        bc_pixels.main(["--lr-schedule", "step", "--out-dir", "unused"])
+
+
+def test_shifted_bc_loss_trains_on_shifted_pixels_and_leaves_the_batch_alone():
+    from rlblocks.imitation import BCLoss
+
+    torch.manual_seed(0)
+    cfg = bc_pixels.Config(image_size=16, channels="4,4", hidden=8)
+    actor = bc_pixels.make_pixel_actor(cfg, 2)
+    batch = TensorDict({"pixels": torch.rand(6, 3, 16, 16), "observation": torch.randn(6, 4),
+                        "action": torch.rand(6, 2) * 2 - 1}, batch_size=[6])
+    before = batch["pixels"].clone()
+    torch.manual_seed(1)
+    shifted = bc_pixels.ShiftedBCLoss(actor, 2)(batch)["loss_bc"]
+    torch.testing.assert_close(batch["pixels"], before)  # the sampled batch is not modified in place
+    torch.manual_seed(1)  # the same offsets, drawn from the global generator: the loss of BC on shifted images
+    reference = BCLoss(actor)(batch.clone().set("pixels", RandomShift(2)(before)))["loss_bc"]
+    torch.testing.assert_close(shifted, reference)
+    assert not torch.isclose(shifted, BCLoss(actor)(batch)["loss_bc"])
