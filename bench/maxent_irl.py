@@ -25,7 +25,8 @@ C. ``--pointmaze SEEDS`` (e.g. ``0-9``): continuous MaxEnt IRL from scratch on P
    ``maxent-irl-pointmaze`` once per seed (``--jobs`` at a time, each in its own process and out-dir under
    ``--pointmaze-dir``; further recipe flags after ``--``), then a table of what each seed shows: where the learned
    reward peaks against the goal cell, the fresh PPO trained on the learned reward alone against the expert, the
-   feature gap first / last against its noise floor; and a PNG of all seeds.
+   feature gap first / last against its noise floor, the env frames the IRL loop and the transfer each used (their
+   total is the budget a peer gets); and a PNG of all seeds.
 
 Usage: ``python bench/maxent_irl.py [--demos 1000] [--horizon 20] [--repeats 3] [--venv DIR] [--no-imitation]
 [--out FILE]``, or ``python bench/maxent_irl.py --pointmaze 0-9 [--jobs 2] [--pointmaze-dir DIR] [--out FILE]
@@ -266,7 +267,8 @@ def pointmaze_runs(seeds: list[int], folder: Path, jobs: int, extra: list[str]) 
 
 def pointmaze_table(runs: list[dict]) -> str:
     head = ["seed", "reward argmax to goal cell", "within 1 cell", "fresh PPO on learned reward", "expert",
-            "transfer / expert", "IRL policy", "gap first", "gap last (mean of 5)", "noise floor", "wall s"]
+            "transfer / expert", "IRL policy", "gap first", "gap last (mean of 5)", "noise floor",
+            "frames IRL + transfer", "wall s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     def pct(r, key):
         return f"{r[key]:.0%}" if key in r else "not run"
@@ -277,7 +279,8 @@ def pointmaze_table(runs: list[dict]) -> str:
             pct(r, "transfer_success_rate"), pct(r, "expert_success_rate"),
             f"{r['transfer_vs_expert']:.2f}" if "transfer_vs_expert" in r else "not run", pct(r, "irl_success_rate"),
             f"{r['feature_gap_first']:.1f}", f"{r['feature_gap_last']:.1f}",
-            f"{r['feature_gap_noise']:.1f}", f"{r['seconds']:.0f}"]) + " |")
+            f"{r['feature_gap_noise']:.1f}", f"{r['frames']:,} + {r.get('transfer_frames', 0):,}",
+            f"{r['seconds']:.0f}"]) + " |")
     peaks = sum(r["reward_peak_to_goal"] <= 1.0 for r in runs)
     ratios = [r["transfer_vs_expert"] for r in runs if "transfer_vs_expert" in r]
     transfers = sum(x >= 0.9 for x in ratios)

@@ -7,15 +7,20 @@ is ``PointMaze_UMaze-v3`` with the start and goal cells fixed (``--start`` / ``-
 test) and ``--max-steps`` steps per episode.
 
 Continuous MaxEnt IRL (``maxent_irl_continuous``; Ziebart et al. 2008, Finn et al. 2016) fits a reward linear in
-normalised RBF features of the ball's (x, y) (``--rbf-grid`` centres per axis over the maze's free area; with
-``--goal-rbf`` one more RBF of the ball's offset from the goal), from ``theta = 0`` and a fresh policy (no BC warm
+normalised RBF features (``--rbf-grid`` centres per axis over the maze's free area) of the ball's position relative
+to the ``desired_goal`` in the observation (``--rbf-frame goal``: the env jitters the goal by up to 0.25 per axis
+each reset and success needs the ball within 0.45 of it, so a map of (x, y) alone peaked beside it on some resets),
+plus two RBFs of the ball's offset from the goal, of widths ``--goal-rbf`` and ``--goal-rbf-wide`` (the expert's
+time parked there, and a slope towards it along the last corridor: without them the map was flat within a cell of
+the goal and a fresh PPO maximised it without stopping there), from ``theta = 0`` and a fresh policy (no BC warm
 start unless ``--bc-steps``). Each iteration collects ``--policy-steps`` batches of ``--episodes-per-batch`` whole
 episodes on the current reward and takes a PPO step on each (``rlblocks.losses.PPOLoss``, advantages normalised
-per minibatch, so that the growing reward scale does not change the actor's step: without it the inner policy
-collapsed mid-run), then one reward step ``theta += lr (mu_E - mu_pi)`` (``--reward-rule gradient``). The feature
-counts are undiscounted by default (``--irl-gamma 1``, Ziebart's finite-horizon counts): the expert's ~70 steps at
-the goal then outweigh its passage through each corridor cell, where with 0.99 they did not and the reward kept
-bumps along the corridor that trapped a fresh learner. The episodes of a batch run side by side in one
+per minibatch: without it the inner policy collapsed mid-run; rewards divided by the running std of their
+discounted sums, ``--scale-rewards``: without it the critic could not follow the growing reward, explained variance
+~0), then one reward step ``theta += lr (mu_E - mu_pi)`` (``--reward-rule gradient``). The feature counts are
+undiscounted by default (``--irl-gamma 1``, Ziebart's finite-horizon counts): the expert's ~70 steps at the goal
+then outweigh its passage through each corridor cell, where with 0.99 they did not and the reward kept bumps along
+the corridor that trapped a fresh learner. The episodes of a batch run side by side in one
 ``VectorGymEnv`` (one TorchRL call steps them all), with a ``LearnedReward`` transform writing ``r_theta`` as the
 reward (the env's own kept as ``true_reward``, never trained on; with ``--backend process`` or ``ray`` the reward
 labels each batch in this process instead).
@@ -76,17 +81,24 @@ class Config:
     bc_steps: int = flag(0, "BC warm start of the actor on the demos (0: none, learn from scratch)", range="[0, inf)")
     bc_lr: float = flag(3e-3, "Adam learning rate of the BC warm start", range="(0, inf)")
     rbf_grid: int = flag(7, "RBF centres per axis over the maze's free area", range="[1, inf)")
-    goal_rbf: float = flag(0.0, "width of one more RBF, of the ball's offset from the goal (0: none)",
+    rbf_frame: str = flag("goal", "the RBFs read the ball's (x, y) ('maze') or its offset from desired_goal, in the "
+                          "observation, placed at the goal cell ('goal')", choices=("maze", "goal"))
+    goal_rbf: float = flag(0.3, "width of one more RBF, of the ball's offset from the goal (0: none)",
                            range="[0, inf)")
+    goal_rbf_wide: float = flag(1.0, "width of a second RBF of that offset (0: none), e.g. a cell wide",
+                                range="[0, inf)")
     irl_gamma: float = flag(1.0, "discount of the feature counts (1: Ziebart's undiscounted counts)", range="(0, 1]")
     gamma: float = flag(0.99, "PPO discount", range="(0, 1]")
     lr: float = flag(1e-3, "PPO Adam learning rate", range="(0, inf)")
     epochs: int = flag(5, "PPO epochs per batch", range="[1, inf)")
     minibatch_size: int = flag(600, "PPO minibatch size", range="[1, inf)")
     entropy_coeff: float = flag(1e-3, "PPO entropy bonus (the MaxEnt policy's entropy)", range="[0, inf)")
+    scale_rewards: bool = flag(True, "PPO (IRL's and the transfer's) on rewards / running std of their returns")
     hidden: int = flag(64, "width of the actor's and critic's two hidden layers", range="[1, inf)")
-    transfer_batches: int = flag(60, "batches of a fresh PPO on the learned reward alone (0: skip)",
+    transfer_batches: int = flag(100, "batches of a fresh PPO on the learned reward alone (0: skip)",
                                  range="[0, inf)")
+    transfer_log_std: float = flag(-0.5, "initial log-std of that fresh PPO's actor (the IRL actor's: -0.5)",
+                                   range="[-5, 1]")
     eval_episodes: int = flag(20, "deterministic evaluation episodes (each policy, expert)", range="[0, inf)",
                               shapes_run=False)
     backend: str = flag("direct", BACKEND_HELP, check=valid_backend, shapes_run=False)
@@ -166,13 +178,14 @@ def make_train_env(cfg: Config, seed: int, copies: int, reward=None):
     return env
 
 
-def make_actor_critic(obs_dim: int, act_dim: int, hidden: int):
-    """A Gaussian actor (state-independent log-std) and a state-value critic, both two tanh layers."""
+def make_actor_critic(obs_dim: int, act_dim: int, hidden: int, log_std: float = -0.5):
+    """A Gaussian actor (state-independent log-std, starting at ``log_std``) and a state-value critic, both two tanh
+    layers."""
     from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
     from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, ValueOperator
 
     body = MLP(in_features=obs_dim, out_features=act_dim, num_cells=[hidden, hidden], activation_class=torch.nn.Tanh)
-    net = torch.nn.Sequential(body, AddStateIndependentNormalScale(act_dim, init_value=-0.5))
+    net = torch.nn.Sequential(body, AddStateIndependentNormalScale(act_dim, init_value=log_std))
     actor = ProbabilisticActor(TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
                                in_keys=["loc", "scale"], distribution_class=IndependentNormal, return_log_prob=True)
     critic = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=[hidden, hidden],
@@ -180,28 +193,66 @@ def make_actor_critic(obs_dim: int, act_dim: int, hidden: int):
     return actor, critic
 
 
+class ReturnScaledUpdate:
+    """``inner(batch)`` on the batch with its rewards divided by the running std of their discounted sums (the
+    reward scaling of SB3's ``VecNormalize``): a positive scale leaves the policy's optimum unchanged, and the critic's
+    targets stay O(1) however large the learned reward grows (unscaled, at |theta| ~ 100, its explained variance
+    stayed ~0 and the fresh PPO did not learn to stop at the goal). Adds ``reward_scale`` to the metrics."""
+
+    def __init__(self, inner, gamma: float, eps: float = 1e-8):
+        self.inner, self.gamma, self.eps = inner, float(gamma), float(eps)
+        self.count, self.mean, self.m2 = 0, 0.0, 0.0  # of every running discounted sum seen (Chan et al.'s merge)
+
+    def __call__(self, batch):
+        r = batch.get(("next", "reward"))
+        done = batch.get(("next", "done")).reshape(-1, batch.shape[-1]).float()
+        flat = r.reshape(-1, batch.shape[-1]).float()
+        ret, acc = torch.zeros_like(flat), torch.zeros_like(flat[:, 0])
+        for t in range(flat.shape[1]):
+            acc = self.gamma * acc + flat[:, t]
+            ret[:, t] = acc
+            acc = acc * (1 - done[:, t])
+        n, mean, var = ret.numel(), float(ret.mean()), float(ret.var(unbiased=False))
+        delta, total = mean - self.mean, self.count + n
+        self.m2 += var * n + delta**2 * self.count * n / total
+        self.mean += delta * n / total
+        self.count = total
+        scale = (self.m2 / self.count) ** 0.5 + self.eps
+        scaled = batch.clone(recurse=False)
+        scaled.set("next", batch.get("next").clone(recurse=False).set("reward", r / scale))
+        return {**self.inner(scaled), "reward_scale": scale}
+
+
 def make_ppo(cfg: Config, actor, critic):
-    """``update(batch)``: GAE, then ``--epochs`` of ``--minibatch-size`` PPO steps (advantages normalised)."""
+    """``update(batch)``: GAE, then ``--epochs`` of ``--minibatch-size`` PPO steps (advantages normalised), on
+    rewards scaled by :class:`ReturnScaledUpdate` with ``--scale-rewards``."""
     from torchrl.objectives import ValueEstimators
 
     from rlblocks.losses import OnPolicyUpdate, PPOLoss
 
     loss = PPOLoss(actor, critic, entropy_coeff=cfg.entropy_coeff, normalize_advantage=True, functional=False)
     loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=0.95)
-    return OnPolicyUpdate(loss, torch.optim.Adam(loss.parameters(), lr=cfg.lr), epochs=cfg.epochs,
-                          minibatch_size=cfg.minibatch_size, max_grad_norm=0.5)
+    update = OnPolicyUpdate(loss, torch.optim.Adam(loss.parameters(), lr=cfg.lr), epochs=cfg.epochs,
+                            minibatch_size=cfg.minibatch_size, max_grad_norm=0.5)
+    return ReturnScaledUpdate(update, cfg.gamma) if cfg.scale_rewards else update
 
 
 def rbf_features(cfg: Config):
     """Normalised RBFs on an ``--rbf-grid`` square grid over the free area's (x, y), width one spacing; with
+    ``--rbf-frame goal`` they read ``(x, y) - desired_goal + c`` instead (``c`` the goal cell's centre: the same map,
+    moved with the env's goal jitter, so that its peak follows the goal the observation shows); with
     ``--goal-rbf`` one more (plain) RBF of the ball's offset from the goal (observation entries 4, 5)."""
     from rlblocks.imitation.maxent_irl_features import ConcatFeatures, RBFFeatures, StateActionFeatures
 
-    maze = RBFFeatures.grid([-1.5, -1.5], [1.5, 1.5], [cfg.rbf_grid] * 2, dims=[0, 1], normalize=True)
-    if not cfg.goal_rbf:
-        return StateActionFeatures(maze)
-    return StateActionFeatures(ConcatFeatures(maze, RBFFeatures(torch.zeros(1, 2), cfg.goal_rbf, dims=[0, 1],
-                                                                relative_to=[4, 5])))
+    if cfg.rbf_frame == "goal":
+        c = cell_center(cfg.goal).tolist()
+        maze = RBFFeatures.grid([-1.5 - c[0], -1.5 - c[1]], [1.5 - c[0], 1.5 - c[1]], [cfg.rbf_grid] * 2,
+                                sigma=3.0 / max(cfg.rbf_grid - 1, 1), dims=[0, 1], normalize=True, relative_to=[4, 5])
+    else:
+        maze = RBFFeatures.grid([-1.5, -1.5], [1.5, 1.5], [cfg.rbf_grid] * 2, dims=[0, 1], normalize=True)
+    goal = [RBFFeatures(torch.zeros(1, 2), width, dims=[0, 1], relative_to=[4, 5])
+            for width in (cfg.goal_rbf, cfg.goal_rbf_wide) if width]
+    return StateActionFeatures(ConcatFeatures(maze, *goal) if goal else maze)
 
 
 def find_demos(cfg: Config, out: Path, recorded: dict | None = None, replacing: bool = False) -> tuple[Path, bool]:
@@ -360,7 +411,7 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
     reward = LinearReward(rbf_features(cfg))
     obs_dim, act_dim = 6, 2
     actor, critic = make_actor_critic(obs_dim, act_dim, cfg.hidden)
-    fresh_actor, fresh_critic = make_actor_critic(obs_dim, act_dim, cfg.hidden)  # the transfer check's agent
+    fresh_actor, fresh_critic = make_actor_critic(obs_dim, act_dim, cfg.hidden, cfg.transfer_log_std)  # transfer
     # Checkpoints after the BC warm start, the IRL loop and the transfer (one library call each): --resume skips
     # what finished and redoes a phase that was cut from its start.
     modules = {"actor": actor, "critic": critic, "reward": reward, "fresh_actor": fresh_actor,
@@ -460,9 +511,10 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
     peak = reward_peak(reward, cfg)
     k = min(5, cfg.iterations)
     frames_irl = cfg.iterations * cfg.policy_steps * cfg.episodes_per_batch * cfg.max_steps
-    summary = {"seed": cfg.seed, "demos": n_demos, "seconds": seconds, "irl_seconds": irl_seconds,
-               "iterations": cfg.iterations, "frames": frames_irl,
-               "transfer_frames": cfg.transfer_batches * cfg.episodes_per_batch * cfg.max_steps,
+    frames_transfer = cfg.transfer_batches * cfg.episodes_per_batch * cfg.max_steps
+    summary = {"seed": cfg.seed, "demos": n_demos, "demo_frames": len(demos), "seconds": seconds,
+               "irl_seconds": irl_seconds, "iterations": cfg.iterations, "frames": frames_irl,
+               "transfer_frames": frames_transfer, "total_frames": frames_irl + frames_transfer,
                "feature_gap_first": float(gap[0]), "feature_gap_last": float(gap[-k:].mean()),
                "feature_gap_noise": float(metrics["feature_gap_noise"][0]),
                "train_success_last": float(metrics["success_rate"][-k:].mean()), "reward_goal": r_goal,
@@ -494,7 +546,8 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
                 f"{summary['expert_success_rate']:.0%}" if "transfer_success_rate" in summary else ""))
     summary["png"] = str(plot(reward, cfg, metrics, summary, out / "maxent_irl_pointmaze.png", title))
     write_json(out / "summary.json", summary)
-    print(f"{prog}: {frames_irl} IRL frames, {cfg.iterations} iterations in {irl_seconds:.1f} s; "
+    print(f"{prog}: {frames_irl} IRL frames ({cfg.iterations} iterations, {irl_seconds:.1f} s) + {frames_transfer} "
+          f"transfer frames = {frames_irl + frames_transfer} env frames; "
           + title.replace("\n", ": "))
     print(f"{prog}: metrics {table.path}, plot {summary['png']}, summary {out / 'summary.json'}")
     return summary

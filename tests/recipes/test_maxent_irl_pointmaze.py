@@ -132,9 +132,14 @@ def test_labelling_each_batch_equals_the_reward_in_the_env():
     torch.testing.assert_close(in_env["next", "reward"], labelled["next", "reward"], rtol=1e-6, atol=1e-6)
 
 
+def features(**settings):
+    """The recipe's reward features for these Config settings (the others at their defaults)."""
+    return maxent_irl_pointmaze.rbf_features(maxent_irl_pointmaze.Config(**settings))
+
+
 def test_goal_rbf_adds_one_feature_of_the_offset_from_the_goal():
-    plain = maxent_irl_pointmaze.rbf_features(maxent_irl_pointmaze.Config())
-    cfg = maxent_irl_pointmaze.Config(goal_rbf=0.3)
+    plain = features(rbf_frame="maze", goal_rbf=0.0, goal_rbf_wide=0.0)
+    cfg = maxent_irl_pointmaze.Config(rbf_frame="maze", goal_rbf=0.3, goal_rbf_wide=0.0)
     both = maxent_irl_pointmaze.rbf_features(cfg)
     assert plain.num_features == 49 and both.num_features == 50
     obs = torch.tensor([[0.9, -0.8, 0.5, 0.0, 1.1, -1.2], [-1.0, 1.0, 0.0, 0.0, 1.0, -1.0]])
@@ -152,3 +157,65 @@ def test_goal_rbf_adds_one_feature_of_the_offset_from_the_goal():
     peak = maxent_irl_pointmaze.reward_peak(reward, cfg)
     torch.testing.assert_close(peak, maxent_irl_pointmaze.cell_center(cfg.goal))
     assert torch.isnan(r).any() and float(torch.nan_to_num(r, nan=0.0).max()) == pytest.approx(1.0)
+
+
+def test_goal_frame_rbfs_move_with_the_goal_in_the_observation():
+    """--rbf-frame goal: the maze grid read at (x, y) - desired_goal + the goal cell's centre (the env's goal jitter
+    undone), so at the cell-centred goal it is the maze frame's map, and shifting goal and ball together keeps it."""
+    maze = features(rbf_frame="maze", goal_rbf=0.0, goal_rbf_wide=0.0)
+    goal = features(rbf_frame="goal", goal_rbf=0.0, goal_rbf_wide=0.0)
+    assert goal.num_features == maze.num_features == 49
+    centred = torch.tensor([[0.9, -0.8, 0.5, 0.0, 1.0, -1.0], [-1.0, 1.0, 0.0, 0.0, 1.0, -1.0]])
+    torch.testing.assert_close(goal(centred), maze(centred))
+    jitter = torch.tensor([0.2, -0.15])
+    moved = centred.clone()
+    moved[:, :2] += jitter
+    moved[:, 4:6] += jitter
+    torch.testing.assert_close(goal(moved), maze(centred))
+    assert not torch.allclose(maze(moved), maze(centred))  # the maze frame does not follow the goal
+    with pytest.raises(SystemExit, match="rbf-frame"):
+        maxent_irl_pointmaze.main(["--rbf-frame", "ball"])
+
+
+def test_goal_rbf_wide_adds_a_second_offset_rbf():
+    """--goal-rbf-wide: one more plain RBF of the offset from the goal, after the narrow one."""
+    cfg = maxent_irl_pointmaze.Config(rbf_frame="goal", goal_rbf=0.3, goal_rbf_wide=1.0)
+    phi = maxent_irl_pointmaze.rbf_features(cfg)
+    narrow = maxent_irl_pointmaze.rbf_features(maxent_irl_pointmaze.Config(rbf_frame="goal", goal_rbf=0.3,
+                                                                            goal_rbf_wide=0.0))
+    assert phi.num_features == 51 and narrow.num_features == 50
+    obs = torch.tensor([[0.9, -0.8, 0.5, 0.0, 1.1, -1.2], [-1.0, 1.0, 0.0, 0.0, 1.0, -1.0]])
+    torch.testing.assert_close(phi(obs)[:, :50], narrow(obs))
+    d2 = ((obs[:, :2] - obs[:, 4:6]) ** 2).sum(-1)
+    torch.testing.assert_close(phi(obs)[:, 50], torch.exp(-d2 / 2.0))
+
+
+def test_return_scaled_update_divides_rewards_by_the_running_std_of_discounted_sums():
+    """--scale-rewards: the inner update sees reward / std of all running discounted sums so far (reset after done);
+    the collected batch itself is left as it was."""
+    from tensordict import TensorDict
+
+    seen = []
+    update = maxent_irl_pointmaze.ReturnScaledUpdate(lambda b: seen.append(b["next", "reward"].clone()) or {"x": 1.0},
+                                                     gamma=0.5)
+    g = torch.Generator().manual_seed(0)
+    batches = []
+    for _ in range(2):
+        r = torch.randn(3, 4, 1, generator=g) * 10
+        done = torch.zeros(3, 4, 1, dtype=torch.bool)
+        done[0, 1] = True  # row 0: an episode ends after step 1, its sum restarts at step 2
+        batches.append(TensorDict({"next": {"reward": r, "done": done}}, batch_size=[3, 4]))
+    sums = []
+    for b in batches:
+        out = update(b)
+        r, d = b["next", "reward"][..., 0].tolist(), b["next", "done"][..., 0].tolist()
+        for row, ends in zip(r, d, strict=True):
+            acc = 0.0
+            for value, end in zip(row, ends, strict=True):
+                acc = 0.5 * acc + value
+                sums.append(acc)
+                acc = 0.0 if end else acc
+        std = torch.tensor(sums).var(unbiased=False).sqrt().item()
+        assert out["x"] == 1.0 and out["reward_scale"] == pytest.approx(std, rel=1e-5)
+        torch.testing.assert_close(seen[-1], b["next", "reward"] / out["reward_scale"])
+    assert not torch.equal(seen[-1], batches[-1]["next", "reward"])  # the batch kept its own (unscaled) rewards
