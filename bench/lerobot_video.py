@@ -8,7 +8,8 @@ Same files, same run, rounds interleaved (ours, lerobot, raw PyAV, ...), each si
   ``DataLoader(num_workers=0)`` does);
 - sequential: every frame in order, 32 at a time (ours ``rb[i:i+32]``, frames and successors as float32), against
   raw PyAV decoding the whole file to uint8 RGB (``container.decode`` + ``to_ndarray("rgb24")`` or a 1-thread
-  reformatter, the faster).
+  reformatter, the faster); the opt-in outputs as rows of their own (``--variants``): ``uint8``
+  (``video_dtype=torch.uint8``), ``no next`` (``next_video=False``) and both.
 
 lerobot cannot be installed beside torch 2.14: its side runs in another venv (``--lerobot-python``, holding
 lerobot 0.4.4 --no-deps, its dataset packages and torchcodec; see /work/shared/DESIGN.md) in a subprocess.
@@ -35,6 +36,11 @@ import torch
 from rlblocks.imitation.lerobot import load_lerobot
 
 ROOT = Path(__file__).resolve().parents[1]
+#: the sequential reads of load_lerobot's opt-in video outputs: row label -> its load_lerobot options (as strings)
+VARIANTS = {"uint8": {"video_dtype": "uint8"}, "no next": {"next_video": False},
+            "uint8, no next": {"video_dtype": "uint8", "next_video": False}}
+#: frames a sequential read decodes at least (passes over a small dataset: 160 frames are ~10 ms of decoding)
+SEQUENTIAL_FRAMES = 2000
 LEROBOT_SIDE = r"""
 import json, sys, time
 import numpy as np, torch
@@ -64,19 +70,39 @@ def _timed(out: dict, name: str, n: int, fn) -> None:
 
 
 def ours(root: Path, backend: str, n_single: int, n_batches: int, storage: str = "memory",
-         cache_dir: str | None = None) -> dict:
+         cache_dir: str | None = None, variants: str = "") -> dict:
+    """Frames/s of single, batch32 and sequential reads; ``"sequential <variant>"`` for each of the ``variants``
+    (comma-separated :data:`VARIANTS` labels separated by ``;``) as well."""
     rb = load_lerobot(root, batch_size=32, video_backend=backend, progress=False, storage=storage, cache_dir=cache_dir)
     rng = np.random.default_rng(0)
     rb[0]
     out: dict = {}
     _timed(out, "single", n_single, lambda: [rb[int(i)] for i in rng.integers(0, len(rb), n_single)])
     _timed(out, "batch32", n_batches * 32, lambda: [rb.sample() for _ in range(n_batches)])
-    _timed(out, "sequential", len(rb), lambda: [rb[i:i + 32] for i in range(0, len(rb), 32)])
+    _timed(out, "sequential", _passes(len(rb)) * len(rb), lambda: _sequential(rb))
+    for label in filter(None, variants.split(";")):
+        options = {k: getattr(torch, v) if k == "video_dtype" else v for k, v in VARIANTS[label].items()}
+        lean = load_lerobot(root, video_backend=backend, progress=False, storage=storage, cache_dir=cache_dir,
+                            **options)
+        lean[0:32]
+        _timed(out, f"sequential {label}", _passes(len(lean)) * len(lean), lambda rb=lean: _sequential(rb))
     return out
 
 
+def _passes(n: int) -> int:
+    """Passes over ``n`` frames that make a sequential read of at least :data:`SEQUENTIAL_FRAMES` frames."""
+    return -(-SEQUENTIAL_FRAMES // n)
+
+
+def _sequential(rb) -> None:
+    """Every frame of ``rb`` in order, ``rb[i:i + 32]``, :func:`_passes` times over (an epoch loop)."""
+    for _ in range(_passes(len(rb))):
+        for i in range(0, len(rb), 32):
+            rb[i:i + 32]
+
+
 def ours_in(baseline: str | None, root: Path, backend: str, n_single: int, n_batches: int, storage: str,
-            cache_dir: str) -> dict:
+            cache_dir: str, variants: str = "") -> dict:
     """:func:`ours` in a fresh one-thread subprocess; importing the rlblocks under ``baseline`` (``PYTHONPATH``) when
     given, else this one."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -84,33 +110,37 @@ def ours_in(baseline: str | None, root: Path, backend: str, n_single: int, n_bat
         env["PYTHONPATH"] = baseline
     code = ("import json, sys, torch; sys.path.insert(0, sys.argv[1]); torch.set_num_threads(1); "
             "from lerobot_video import ours; print(json.dumps(ours(*sys.argv[2:4], int(sys.argv[4]), "
-            "int(sys.argv[5]), *sys.argv[6:8])))")
+            "int(sys.argv[5]), *sys.argv[6:9])))")
     out = subprocess.run([sys.executable, "-c", code, str(Path(__file__).parent), str(root), backend, str(n_single),
-                          str(n_batches), storage, cache_dir], capture_output=True, text=True, env=env, check=False,
-                         cwd="/")
+                          str(n_batches), storage, cache_dir, variants], capture_output=True, text=True, env=env,
+                         check=False, cwd="/")
     if out.returncode:
         raise RuntimeError(f"baseline side failed:\n{out.stderr[-2000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def raw_pyav(files: list[Path]) -> dict:
-    """Decode every frame to ``uint8`` RGB, the faster of PyAV's default ``to_ndarray`` and a 1-thread reformatter
-    (each by the wall clock and by CPU time)."""
+    """Decode every frame to ``uint8`` RGB (passes over the files until :data:`SEQUENTIAL_FRAMES` frames), the fastest
+    of PyAV's defaults (``to_ndarray``), a 1-thread reformatter, and that plus a 1-thread decoder (each best by the wall
+    clock and by CPU time, separately)."""
     import av
     from av.video.reformatter import VideoReformatter
 
     runs = []
-    for one_thread in (False, True):
+    for mode in ("default", "1-thread rgb", "1-thread decode and rgb"):
         n, t, c = 0, time.perf_counter(), time.process_time()
-        for path in files:
-            with av.open(str(path)) as container:
-                scaler = VideoReformatter()
-                for frame in container.decode(video=0):
-                    if one_thread:
-                        scaler.reformat(frame, format="rgb24", threads=1).to_ndarray()
-                    else:
-                        frame.to_ndarray(format="rgb24")
-                    n += 1
+        while n < SEQUENTIAL_FRAMES:
+            for path in files:
+                with av.open(str(path)) as container:
+                    stream, scaler = container.streams.video[0], VideoReformatter()
+                    if mode == "1-thread decode and rgb":
+                        stream.codec_context.thread_count = 1
+                    for frame in container.decode(stream):
+                        if mode == "default":
+                            frame.to_ndarray(format="rgb24")
+                        else:
+                            scaler.reformat(frame, format="rgb24", threads=1).to_ndarray()
+                        n += 1
         runs.append((n / (time.perf_counter() - t), n / (time.process_time() - c)))
     return {"sequential": max(r[0] for r in runs), "sequential_cpu": max(r[1] for r in runs)}
 
@@ -137,6 +167,8 @@ def main():
     parser.add_argument("--storages", nargs="+", default=["memory", "memmap"], choices=["memory", "memmap"])
     parser.add_argument("--backends", nargs="+", default=["pyav", "torchcodec"], choices=["pyav", "torchcodec"])
     parser.add_argument("--cache-dir", default="/tmp/rlblocks-lerobot-video-cache", help="memmap caches (scratch)")
+    parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS),
+                        help="opt-in outputs whose sequential reads get rows of their own (not for --baseline)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     files = load_lerobot(args.dataset, progress=False).meta.video_files
@@ -149,9 +181,14 @@ def main():
                 for label, where in (("", None), ("baseline ", args.baseline)):
                     if label and not where:
                         continue
-                    rows.setdefault(f"rlblocks {label}{storage} ({backend})", []).append(
-                        ours_in(where, args.dataset.resolve(), backend, args.n_single, args.n_batches, storage,
-                                args.cache_dir))
+                    got = ours_in(where, args.dataset.resolve(), backend, args.n_single, args.n_batches, storage,
+                                  args.cache_dir, "" if label else ";".join(args.variants))
+                    name = f"rlblocks {label}{storage} ({backend})"
+                    for variant in (args.variants if not label else []):
+                        rows.setdefault(f"{name}, {variant}", []).append(
+                            {k: got.pop(f"sequential {variant}{clock}") for k, clock in
+                             (("sequential", ""), ("sequential_cpu", "_cpu"))})
+                    rows.setdefault(name, []).append(got)
         if Path(args.lerobot_python).exists():
             rows.setdefault(f"lerobot 0.4.4 ({args.lerobot_backend})", []).append(
                 lerobot(args.lerobot_python, args.dataset, args.n_single, args.n_batches, args.lerobot_backend))
@@ -176,7 +213,7 @@ def main():
         for name in (k for k in rows if k.startswith("rlblocks")):
             ours_runs = rows[name]
             parts = [f"sequential / raw PyAV {_ratio(ours_runs, rows['raw PyAV'], 'sequential' + clock)}"]
-            if peer is not None:
+            if peer is not None and "single" in ours_runs[0]:
                 parts = [f"single / lerobot {_ratio(ours_runs, rows[peer], 'single' + clock)}",
                          f"batch32 / lerobot {_ratio(ours_runs, rows[peer], 'batch32' + clock)}", *parts]
             print(f"- {name}: " + "; ".join(parts))

@@ -10,7 +10,9 @@ Layout of the stored TensorDict (one row per frame, TorchRL's ``("next", key)`` 
   ``("next", "done")`` is their union; root ``done``/``terminated``/``truncated`` are False as in collector data;
 - ``episode``, ``frame``, ``timestamp``, ``dataset_index`` (LeRobot's ``index``: the buffer writes its own
   ``"index"`` on sampling) and ``task_index``; the sampling transform adds the ``task`` string;
-- video features as frame references, decoded on sampling (see :mod:`rlblocks.imitation.lerobot.video`);
+- video features as frame references, decoded on sampling (see :mod:`rlblocks.imitation.lerobot.video`) to
+  ``float32 [C, H, W]`` in [0, 1], or ``uint8`` as stored with ``video_dtype=torch.uint8``; ``next_video=False``
+  leaves their successors (``("next", key)``) out;
 - image features (PNG files inside the parquet, lerobot's ``dtype: "image"``) as row references, decoded on sampling
   by :class:`LeRobotImages` to what a video feature gives: ``float32 [C, H, W]`` in [0, 1].
 
@@ -59,7 +61,7 @@ from .format import (
 )
 from .images import check_image_column, decode_png, image_hwc
 from .stats import read_stats, stats_quantile_aggregation
-from .video import VIDEO_REF, LeRobotFrames
+from .video import VIDEO_REF, LeRobotFrames, check_video_options
 from .windows import LeRobotWindows, delta_indices
 
 #: Rows decoded at a time when building a memory-mapped cache (pieces hold whole episodes, so they can be longer);
@@ -213,6 +215,8 @@ def load_lerobot(
     progress: bool = True,
     video_backend: str = "pyav",
     prefetch: int | None = None,
+    video_dtype: torch.dtype = torch.float32,
+    next_video: bool = True,
 ) -> LeRobotReplayBuffer:
     """Load a LeRobot dataset as a TorchRL replay buffer (layout in the module docstring).
 
@@ -242,6 +246,11 @@ def load_lerobot(
         video_backend: ``"pyav"`` (default) or ``"torchcodec"`` (needs the system FFmpeg); decoders stay open per
             file and process (see :mod:`rlblocks.imitation.lerobot.video`).
         prefetch: batches sampled ahead in background threads (TorchRL's ``ReplayBuffer(prefetch=...)``).
+        video_dtype: video frames as ``torch.float32`` in [0, 1] (default) or ``torch.uint8`` as decoded (0..255, a
+            quarter of the bytes, no conversion: ``x.float() / 255`` gives the default's values); same ``[C, H, W]``
+            layout. Image features stay ``float32``.
+        next_video: False leaves video features' successor frames undecoded and out of sampled batches (no
+            ``("next", key)`` entry for them); every other key is as with the default, True.
 
     Raises:
         UnfinishedWriteError: the folder is a LeRobotWriter's unfinished write (it holds ``UNFINISHED_MARKER``).
@@ -249,6 +258,7 @@ def load_lerobot(
             task indices, truncated or corrupt files); the message names the file and the fix. The reader never
             writes to the folder, and its checks are vectorised over whole columns.
     """
+    check_video_options(video_dtype, next_video)
     if next_done_is not in ("terminated", "truncated"):
         raise ValueError(f"next_done_is must be 'terminated' or 'truncated', got {next_done_is!r}")
     if storage not in ("memory", "memmap"):
@@ -313,7 +323,7 @@ def load_lerobot(
     if slice_len is not None:
         sampler = SliceSampler(slice_len=slice_len, traj_key="episode", strict_length=False)
     transform = LeRobotFrames(meta.tasks, [feature_to_key(n, key_map) for n in videos], meta.video_files, meta.fps,
-                              backend=video_backend)
+                              backend=video_backend, dtype=video_dtype, next_video=next_video)
     rb = LeRobotReplayBuffer(meta=meta, storage=store, sampler=sampler, batch_size=batch_size, transform=transform,
                              prefetch=prefetch)
     if reading["images"]:

@@ -36,6 +36,18 @@ CACHE_SIZE = 16
 SMALL_FRAME = 640 * 480
 #: references per decode call up to which they are grouped in plain Python (numpy's per-call overhead dominates there)
 SMALL_BATCH = 64
+#: the pixel dtypes :class:`LeRobotFrames` outputs: ``float32`` in [0, 1] (the default) or ``uint8`` as stored
+VIDEO_DTYPES = (torch.float32, torch.uint8)
+
+
+def check_video_options(dtype, next_video) -> None:
+    """Raise ``ValueError`` (naming the accepted values) for a video ``dtype`` or ``next_video`` flag out of range."""
+    if not isinstance(dtype, torch.dtype) or dtype not in VIDEO_DTYPES:
+        raise ValueError(f"video_dtype must be torch.float32 (frames in [0, 1], the default) or torch.uint8 (frames as "
+                         f"stored, 0..255), got {dtype!r}.")
+    if not isinstance(next_video, bool):
+        raise ValueError(f"next_video must be True (decode the successor frames at ('next', key), the default) or "
+                         f"False (leave them out), got {next_video!r}.")
 
 
 def require_av():
@@ -116,29 +128,39 @@ class PyAVDecoder:
 
     def frames(self, times: np.ndarray) -> np.ndarray:
         """Frames at ``times`` (seconds, sorted ascending) as ``uint8 [n, H, W, 3]``."""
-        out = []
+        out = None  # allocated at the first frame: each frame is copied once, into it
         try:
-            for t in map(float, times):
+            for i, t in enumerate(map(float, times)):
                 if self._frame is not None and abs(self._frame_t - t) <= self.tol:  # the frame just decoded again
-                    out.append(self._array())
+                    out = self._put(out, i, len(times))
                     continue
                 # seek when t is behind, or when a keyframe past the next two frames lets decoding skip frames
+                # (no keyframe search when t is at most the frame after next: t + tol <= frame_t + 5 tol)
+                far = t > self._frame_t + 4 * self.tol
                 if (self._frames is None or t < self._frame_t - self.tol
-                        or self._keyframe_before(t) > self._frame_t + 5 * self.tol):
+                        or (far and self._keyframe_before(t) > self._frame_t + 5 * self.tol)):
                     self._seek(self._keyframe_before(t) if self.keyframes else t)
                 if not self._advance(t):  # the seek landed past t (an odd index): decode from the start instead
                     self._seek(0.0)
                     if not self._advance(t):
                         raise LeRobotFormatError(f"{self.path}: no frame within {self.tol:.4f} s of {t:.4f} s "
                                                  f"(nearest {self._frame_t:.4f} s).")
-                out.append(self._array())
+                out = self._put(out, i, len(times))
         except self._av.error.FFmpegError as err:
             self._frames = None
             raise self._error(err) from err
         except LeRobotFormatError:
             self._frames = None
             raise
-        return np.stack(out) if out else np.empty((0, 0, 0, 3), np.uint8)
+        return out if out is not None else np.empty((0, 0, 0, 3), np.uint8)
+
+    def _put(self, out: np.ndarray | None, i: int, n: int) -> np.ndarray:
+        """``out[i]`` = the current frame (``out`` made ``[n, H, W, 3]`` when None)."""
+        rgb = self._array()
+        if out is None:
+            out = np.empty((n, *rgb.shape), np.uint8)
+        out[i] = rgb
+        return out
 
     def _array(self) -> np.ndarray:
         if self._rgb is None:
@@ -146,7 +168,10 @@ class PyAVDecoder:
             # the child (a DataLoader worker) on its first conversion
             # (one scaler thread for small frames: starting threads costs ~20x the conversion of a 96x96 frame)
             threads = 1 if self._frame.width * self._frame.height <= SMALL_FRAME else 0
-            self._rgb = self._reformatter.reformat(self._frame, format="rgb24", threads=threads).to_ndarray()
+            plane = self._reformatter.reformat(self._frame, format="rgb24", threads=threads).planes[0]
+            # a view of the RGB frame's rows (padded to ``line_size``): copied once, by ``_put``, not by to_ndarray too
+            rows = np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)
+            self._rgb = rows[:, :plane.width * 3].reshape(plane.height, plane.width, 3)
         return self._rgb
 
     def _advance(self, t: float) -> bool:
@@ -289,7 +314,8 @@ class LeRobotFrames(Transform):
 
     Every ``("video_ref", *key)`` and ``("next", "video_ref", *key)`` reference of a video feature (of any batch shape,
     windows included) is decoded in one grouped pass per feature: each distinct (file, time) once, file by file in
-    time order, through :attr:`cache`.
+    time order, through :attr:`cache`. With ``next_video=False`` the successor references are dropped undecoded
+    (no ``("next", *key)`` entry).
 
     Args:
         tasks: task strings indexed by ``task_index``.
@@ -298,26 +324,32 @@ class LeRobotFrames(Transform):
         fps: the dataset frame rate (sets the timestamp tolerance).
         backend: ``"pyav"`` (default) or ``"torchcodec"``.
         cache_size: decoders kept open per process.
+        dtype: ``torch.float32`` (default: ``x / 255`` in [0, 1]) or ``torch.uint8`` (the decoded values, no
+            conversion); the ``[C, H, W]`` layout is the same.
+        next_video: decode the successor frames (default) or drop their references.
     """
 
     def __init__(self, tasks: list[str], videos: list, video_files: list[Path], fps: float, *, backend: str = "pyav",
-                 cache_size: int = CACHE_SIZE):
+                 cache_size: int = CACHE_SIZE, dtype: torch.dtype = torch.float32, next_video: bool = True):
         super().__init__(in_keys=[], out_keys=[])
+        check_video_options(dtype, next_video)
         self.tasks, self.videos, self.video_files, self.fps = list(tasks), list(videos), list(video_files), fps
         self.cache = DecoderCache(cache_size, backend)
+        self.dtype, self.next_video = dtype, next_video
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = tensordict.keys(include_nested=True)
         found = []  # (key, [(prefix, reference TensorDict)]) of each video feature present
+        prefixes = ((), ("next",)) if self.next_video else ((),)
         for key in self.videos:
             key = key if isinstance(key, tuple) else (key,)
-            refs = [(prefix, tensordict.get((*prefix, VIDEO_REF, *key))) for prefix in ((), ("next",))
+            refs = [(prefix, tensordict.get((*prefix, VIDEO_REF, *key))) for prefix in prefixes
                     if (*prefix, VIDEO_REF, *key) in keys]
             if refs:
                 found.append((key, refs))
         # A buffer may hand over its storage itself (rb[:]): work on a shallow copy so no transform writes into it
         # (the references dropped first, so that the copy has fewer levels to make).
-        if VIDEO_REF in tensordict.keys():
+        if VIDEO_REF in tensordict.keys() or ("next", VIDEO_REF) in keys:
             tensordict = tensordict.exclude(VIDEO_REF, ("next", VIDEO_REF))
         tensordict = tensordict.copy()
         if "task_index" in tensordict.keys():
@@ -344,10 +376,14 @@ class LeRobotFrames(Transform):
 
     def decode(self, refs: list[TensorDictBase], key: tuple = (), episode: torch.Tensor | None = None
                ) -> list[torch.Tensor]:
-        """The frames of each reference TensorDict (``file``, ``time`` entries) as ``float32 [*shape, C, H, W]``."""
+        """The frames of each reference TensorDict (``file``, ``time`` entries) as ``[*shape, C, H, W]`` of
+        :attr:`dtype` (``float32`` in [0, 1] by default)."""
         files = np.concatenate([ref["file"].reshape(-1).cpu().numpy() for ref in refs])
         times = np.concatenate([ref["time"].reshape(-1).cpu().numpy() for ref in refs])
-        if len(files) <= SMALL_BATCH:  # a few frames (rb[i], small batches): Python's sort beats numpy's call overhead
+        df = np.diff(files)
+        if len(files) > 1 and ((df > 0) | ((df == 0) & (np.diff(times) > 0))).all():  # distinct, in order (sequential)
+            inverse, u_files, u_times = np.arange(len(files)), files, times
+        elif len(files) <= SMALL_BATCH:  # a few frames (rb[i], small batches): Python's sort beats numpy's overhead
             pairs = list(zip(files.tolist(), times.tolist(), strict=True))
             distinct = sorted(set(pairs))
             where = {p: i for i, p in enumerate(distinct)}
@@ -364,18 +400,12 @@ class LeRobotFrames(Transform):
             u_files, u_times = f_sorted[new], t_sorted[new]
         bounds = np.r_[0, np.nonzero(u_files[1:] != u_files[:-1])[0] + 1, len(u_files)]
         frames = None
+        if len(bounds) == 2 and len(u_files):  # one file: its frames as decoded (an array of this call's), uncopied
+            bounds = bounds[:1]
+            frames = self._decode_file(int(u_files[0]), u_times, refs, key, episode)
         for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
             f = int(u_files[lo])
-            try:
-                decoder = self.cache.get(self.video_files[f], self.fps)
-                with decoder.lock:
-                    decoded = decoder.frames(u_times[lo:hi])  # times are sorted within a file
-            except LeRobotFormatError as err:
-                eps = _episodes_of(refs, episode, f)
-                raise LeRobotFormatError(
-                    f"video {key} of episodes {eps}: {err} Re-download the dataset or re-record those episodes; or "
-                    "load without video (video=False) or without those episodes (episodes=[...])."
-                ) from err
+            decoded = self._decode_file(f, u_times[lo:hi], refs, key, episode)
             if frames is None:
                 frames = np.empty((len(u_files), *decoded.shape[1:]), np.uint8)
             if decoded.shape[1:] != frames.shape[1:]:
@@ -386,6 +416,9 @@ class LeRobotFrames(Transform):
         # two outputs share memory (an in-place edit of one never shows in another), and no frame is converted to
         # float and then copied again. Layouts as before: the first output, when its frames are distinct and in order
         # (a sequential read), in the frames' own [N, H, W, C] memory order; the others contiguous [N, C, H, W].
+        # uint8 outputs: the same layouts, the first one a view of ``frames`` (made for this call only, so shared by
+        # no other output: a later one indexes into a copy).
+        as_uint8 = self.dtype == torch.uint8
         out, start = [], 0
         for k, ref in enumerate(refs):
             n = ref.batch_size.numel()
@@ -394,10 +427,24 @@ class LeRobotFrames(Transform):
                 pixels = torch.from_numpy(frames[int(seg[0]):int(seg[0]) + n]).permute(0, 3, 1, 2)
             else:
                 pixels = torch.from_numpy(frames[seg]).permute(0, 3, 1, 2).contiguous()
-            pixels = pixels.float().div_(255.0)
+            if not as_uint8:
+                pixels = pixels.float().div_(255.0)
             out.append(pixels.reshape(*ref.batch_size, *pixels.shape[1:]).to(ref.device))
             start += n
         return out
+
+    def _decode_file(self, f: int, times: np.ndarray, refs, key, episode) -> np.ndarray:
+        """The frames of video file ``f`` at sorted ``times``; a decoding error names the episodes referring to it."""
+        try:
+            decoder = self.cache.get(self.video_files[f], self.fps)
+            with decoder.lock:
+                return decoder.frames(times)
+        except LeRobotFormatError as err:
+            eps = _episodes_of(refs, episode, f)
+            raise LeRobotFormatError(
+                f"video {key} of episodes {eps}: {err} Re-download the dataset or re-record those episodes; or "
+                "load without video (video=False) or without those episodes (episodes=[...])."
+            ) from err
 
 
 def _episodes_of(refs: list[TensorDictBase], episode: torch.Tensor | None, file: int) -> list | str:
