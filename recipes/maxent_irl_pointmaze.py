@@ -26,10 +26,11 @@ reward (the env's own kept as ``true_reward``, never trained on; with ``--backen
 labels each batch in this process instead).
 
 Then the claim is checked: a fresh PPO agent is trained on the learned reward alone (``--transfer-batches``, env
-reward removed) and evaluated with the IRL policy and the expert (success = at the goal at the episode's end,
-deterministic actions). Outputs: CSV logs, ``summary.json`` and a PNG with the learned reward over the maze (goal
-and argmax marked), the feature-expectation gap against its noise floor (the gap a policy equal to the expert
-would show with as many episodes), and the success rates.
+reward removed; ``--transfer-restarts K``: K fresh agents, the one of the highest learned return kept, a choice that
+reads the learned reward alone) and evaluated with the IRL policy and the expert (success = at the goal at the
+episode's end, deterministic actions). Outputs: CSV logs, ``summary.json`` and a PNG with the learned reward over
+the maze (goal and argmax marked), the feature-expectation gap against its noise floor (the gap a policy equal to
+the expert would show with as many episodes), and the success rates.
 
     rlblocks run maxent-irl-pointmaze --seed 1
 """
@@ -99,6 +100,8 @@ class Config:
                                  range="[0, inf)")
     transfer_log_std: float = flag(-0.5, "initial log-std of that fresh PPO's actor (the IRL actor's: -0.5)",
                                    range="[-5, 1]")
+    transfer_restarts: int = flag(1, "fresh PPO runs on the learned reward; the one of the highest learned return "
+                                  "(mean of its last 5 batches) is kept and evaluated", range="[1, inf)")
     eval_episodes: int = flag(20, "deterministic evaluation episodes (each policy, expert)", range="[0, inf)",
                               shapes_run=False)
     backend: str = flag("direct", BACKEND_HELP, check=valid_backend, shapes_run=False)
@@ -221,6 +224,14 @@ class ReturnScaledUpdate:
         scaled = batch.clone(recurse=False)
         scaled.set("next", batch.get("next").clone(recurse=False).set("reward", r / scale))
         return {**self.inner(scaled), "reward_scale": scale}
+
+
+def best_restart(runs: list) -> int:
+    """The index of the run of the highest ``learned_return`` (the first of equals): the transfer's model selection,
+    on the learned objective alone."""
+    if not runs:
+        raise ValueError("best_restart: no runs to choose from")
+    return max(range(len(runs)), key=lambda i: (runs[i]["learned_return"], -i))
 
 
 def make_ppo(cfg: Config, actor, critic):
@@ -489,18 +500,43 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
     transfer = state.get("transfer")
     if cfg.transfer_batches and state["phase"] != "transfer":
         reward.requires_grad_(False)
-        collector = collector_for(fresh_actor, reward, cfg.seed + 2)
-        update, rows = make_ppo(cfg, fresh_actor, fresh_critic), MetricsCSV(out / logs[1] / "metrics.csv",
-                                                                            step="batch")
-        for b, batch in enumerate(tqdm(collector, total=cfg.transfer_batches, desc=f"{prog} transfer")):
-            learned = batch["next", "reward"].sum(-2).mean().item()
-            success = (batch["next", "true_reward"][..., -1, 0] > 0).float().mean().item()
-            rows.log(b + 1, {"learned_return": learned, "train_success_rate": success, **update(batch)})
-            collector.update_policy_weights_()
-            if b + 1 == cfg.transfer_batches:
-                break
-        collector.shutdown()
-        transfer = {"batches": cfg.transfer_batches}
+
+        def train_transfer(agent, value, seed: int, path: Path) -> float:
+            """A fresh PPO on the frozen learned reward; its learned return (mean of the last 5 batches)."""
+            collector = collector_for(agent, reward, seed)
+            update, rows, returns = make_ppo(cfg, agent, value), MetricsCSV(path, step="batch"), []
+            for b, batch in enumerate(tqdm(collector, total=cfg.transfer_batches, desc=f"{prog} transfer")):
+                returns.append(batch["next", "reward"].sum(-2).mean().item())
+                success = (batch["next", "true_reward"][..., -1, 0] > 0).float().mean().item()
+                rows.log(b + 1, {"learned_return": returns[-1], "train_success_rate": success, **update(batch)})
+                collector.update_policy_weights_()
+                if b + 1 == cfg.transfer_batches:
+                    break
+            collector.shutdown()
+            return float(np.mean(returns[-5:]))
+
+        runs, kept = [], None
+        for k in range(cfg.transfer_restarts):
+            if k:  # another fresh agent and env seed (run 0 is the single run of --transfer-restarts 1)
+                torch.manual_seed(cfg.seed + 1000 * k)
+                agent, value = make_actor_critic(obs_dim, act_dim, cfg.hidden, cfg.transfer_log_std)
+            else:
+                agent, value = fresh_actor, fresh_critic
+            name = "metrics.csv" if k == 0 else f"metrics_restart{k}.csv"
+            entry = {"restart": k, "learned_return": train_transfer(agent, value, cfg.seed + 2 + 1000 * k,
+                                                                    out / logs[1] / name)}
+            if cfg.transfer_restarts > 1 and cfg.eval_episodes:  # reported only: the choice reads the learned return
+                entry["success_rate"] = evaluate(cfg, agent, cfg.seed + 1)["success_rate"]
+            runs.append(entry)
+            if best_restart(runs) == k and k:
+                kept = {"actor": {n: t.clone() for n, t in agent.state_dict().items()},
+                        "critic": {n: t.clone() for n, t in value.state_dict().items()}}
+            elif best_restart(runs) == 0:
+                kept = None
+        if kept is not None:  # a later restart won: it becomes the transfer agent (checkpointed, evaluated)
+            fresh_actor.load_state_dict(kept["actor"])
+            fresh_critic.load_state_dict(kept["critic"])
+        transfer = {"batches": cfg.transfer_batches, "restarts": runs, "kept": best_restart(runs)}
         checkpoint("transfer", transfer=transfer)
     seconds = time.perf_counter() - start
     gap = metrics["feature_gap"]
@@ -511,7 +547,7 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
     peak = reward_peak(reward, cfg)
     k = min(5, cfg.iterations)
     frames_irl = cfg.iterations * cfg.policy_steps * cfg.episodes_per_batch * cfg.max_steps
-    frames_transfer = cfg.transfer_batches * cfg.episodes_per_batch * cfg.max_steps
+    frames_transfer = cfg.transfer_restarts * cfg.transfer_batches * cfg.episodes_per_batch * cfg.max_steps  # all runs
     summary = {"seed": cfg.seed, "demos": n_demos, "demo_frames": len(demos), "seconds": seconds,
                "irl_seconds": irl_seconds, "iterations": cfg.iterations, "frames": frames_irl,
                "transfer_frames": frames_transfer, "total_frames": frames_irl + frames_transfer,
@@ -527,6 +563,8 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
     if cfg.keep_best:
         summary["best_iteration"] = int(metrics["is_best"].argmax()) + 1
         summary["feature_gap_best"] = float(gap[metrics["is_best"].bool()].squeeze())
+    if transfer and "restarts" in transfer:
+        summary["transfer_restarts"], summary["transfer_kept"] = transfer["restarts"], transfer["kept"]
     if cfg.eval_episodes:
         eval_env = make_env(cfg, cfg.seed + 1)
         runs = [("irl", actor), ("expert", pointmaze_expert(eval_env))]

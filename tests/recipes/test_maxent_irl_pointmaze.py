@@ -219,3 +219,57 @@ def test_return_scaled_update_divides_rewards_by_the_running_std_of_discounted_s
         assert out["x"] == 1.0 and out["reward_scale"] == pytest.approx(std, rel=1e-5)
         torch.testing.assert_close(seen[-1], b["next", "reward"] / out["reward_scale"])
     assert not torch.equal(seen[-1], batches[-1]["next", "reward"])  # the batch kept its own (unscaled) rewards
+
+
+def test_best_restart_keeps_the_highest_learned_return():
+    runs = [{"learned_return": r} for r in (3.0, 7.5, -1.0, 7.5)]
+    assert maxent_irl_pointmaze.best_restart(runs) == 1  # the highest; of equals, the first
+    assert maxent_irl_pointmaze.best_restart(runs[:1]) == 0 and maxent_irl_pointmaze.best_restart(runs[2:]) == 1
+    with pytest.raises(ValueError, match="no runs"):
+        maxent_irl_pointmaze.best_restart([])
+
+
+RESTART_TINY = ["--start", "3,2", "--goal", "3,3", "--max-steps", "40", "--record-episodes", "2", "--iterations",
+                "1", "--policy-steps", "1", "--episodes-per-batch", "2", "--epochs", "1", "--minibatch-size", "40",
+                "--hidden", "16", "--eval-episodes", "1", "--transfer-batches", "6"]
+
+
+def learned_returns(path: Path) -> list:
+    import csv
+
+    with path.open() as f:
+        return [float(row["learned_return"]) for row in csv.DictReader(f)]
+
+
+@pytest.mark.slow
+def test_transfer_restarts_keep_the_run_of_the_highest_learned_return(tmp_path, monkeypatch):
+    """--transfer-restarts 2: run 0 is the run of --transfer-restarts 1 (the default), batch for batch; the kept agent
+    (checkpointed and evaluated) is the one best_restart picks from the learned returns."""
+    one = maxent_irl_pointmaze.main([*RESTART_TINY, "--out-dir", str(tmp_path / "one")])
+    demos = ["--dataset", str(tmp_path / "one" / "demos")]  # the same demonstrations
+    two = maxent_irl_pointmaze.main([*RESTART_TINY, *demos, "--transfer-restarts", "2", "--out-dir",
+                                     str(tmp_path / "two")])
+    ret_one = learned_returns(tmp_path / "one" / "transfer" / "metrics.csv")
+    assert len(ret_one) == 6 and ret_one == learned_returns(tmp_path / "two" / "transfer" / "metrics.csv")
+    ret_two = learned_returns(tmp_path / "two" / "transfer" / "metrics_restart1.csv")
+    assert len(ret_two) == 6 and ret_two != ret_one  # another fresh agent
+    assert one["transfer_restarts"] == [{"restart": 0, "learned_return": pytest.approx(sum(ret_one[-5:]) / 5)}]
+    assert one["transfer_kept"] == 0 and two["transfer_frames"] == 2 * one["transfer_frames"] == 2 * 6 * 2 * 40
+    runs = two["transfer_restarts"]
+    assert [r["learned_return"] for r in runs] == pytest.approx([sum(ret_one[-5:]) / 5, sum(ret_two[-5:]) / 5])
+    kept = 0 if runs[0]["learned_return"] >= runs[1]["learned_return"] else 1
+    assert two["transfer_kept"] == kept and two["transfer_success_rate"] == runs[kept]["success_rate"]
+    marker = json.loads((tmp_path / "two" / "rlblocks-run.json").read_text())
+    assert marker["config"]["transfer_restarts"] == 2
+
+    def agent(name):
+        return torch.load(tmp_path / name / "checkpoint.pt", weights_only=False)["modules"]["fresh_actor"]
+
+    monkeypatch.setattr(maxent_irl_pointmaze, "best_restart", lambda runs: len(runs) - 1)  # always the last run
+    maxent_irl_pointmaze.main([*RESTART_TINY, *demos, "--transfer-restarts", "2", "--out-dir", str(tmp_path / "last")])
+    first, last = agent("one"), agent("last")
+    assert any(not torch.equal(first[k], last[k]) for k in first)  # run 1's agent replaced run 0's
+    for k, v in agent("two").items():
+        torch.testing.assert_close(v, (first, last)[kept][k], rtol=0, atol=0)
+    with pytest.raises(SystemExit, match=r"--transfer-restarts 1 \(saved run: 2\)"):
+        maxent_irl_pointmaze.main([*RESTART_TINY, *demos, "--resume", "true", "--out-dir", str(tmp_path / "two")])
