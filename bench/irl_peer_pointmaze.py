@@ -17,7 +17,9 @@ Adam 1e-3, gamma 0.99, GAE 0.95, entropy 1e-3, two tanh layers of 64, initial lo
 env frames each (default: the recipe's IRL budget, iterations x policy-steps x episodes-per-batch x max-steps of its
 ``Config``); the demos enter as exact transitions (each episode's last frame dropped: LeRobot stores no successor
 for it); (4) reward transfer: a fresh SB3 PPO on AIRL's learned reward alone (``reward_test`` through
-``RewardVecEnvWrapper``; the env's reward unused) for ``--transfer-frames`` (default: the recipe's transfer budget);
+``RewardVecEnvWrapper``; the env's reward unused) for ``--transfer-frames`` (default: the recipe's transfer budget),
+with ``--transfer-scale-rewards`` through ``VecNormalize(norm_obs=False, norm_reward=True)`` (the recipe's
+``--scale-rewards``);
 (5) deterministic success over ``--eval-episodes`` episodes: the generator and transfer policies in the peer's env
 and, their weights exported, in OURS (the recipe's ``evaluate``, on the seeds the recipe evaluates its policies
 and the expert on), and the expert in ours. Also a physics check: the demos' transitions replayed in the peer's
@@ -64,6 +66,7 @@ from imitation.util import logger as imit_logger
 from imitation.util.networks import RunningNorm
 from imitation.util.util import make_vec_env
 from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import VecNormalize
 
 cfg = json.loads(Path(sys.argv[1]).read_text())
 out = Path(cfg["out"])
@@ -176,12 +179,15 @@ for algo in cfg["algos"]:
         reward = trainer.reward_test
         reward.eval()
         wrapped = RewardVecEnvWrapper(venv_for(seed + 2), reward_fn=reward.predict_processed)
+        if cfg["transfer_scale_rewards"]:  # rewards / running std of their discounted returns (clipped to +-10)
+            wrapped = VecNormalize(wrapped, norm_obs=False, norm_reward=True, gamma=cfg["gamma"])
         fresh = ppo(wrapped, seed + 2)
         t = time.perf_counter()
         fresh.learn(cfg["transfer_frames"])
         result["transfer_seconds"] = time.perf_counter() - t
         result["transfer_frames"] = int(fresh.num_timesteps)
         result["transfer_reward_net"] = type(reward).__name__
+        result["transfer_scale_rewards"] = bool(cfg["transfer_scale_rewards"])
         result["transfer_success_peer_env"] = evaluate(fresh, cfg["eval_seed"])
         arrays.update({f"transfer_{k}": v for k, v in weights(fresh).items()})
     print(json.dumps({k: v for k, v in result.items()
@@ -315,6 +321,7 @@ def run_seed(seed: int, args, py: Path) -> dict:
                 "minibatch": cfg.minibatch_size, "epochs": cfg.epochs, "lr": cfg.lr, "gamma": cfg.gamma,
                 "ent_coef": cfg.entropy_coeff, "hidden": cfg.hidden, "demo_batch": args.demo_batch,
                 "total_frames": args.total_frames, "transfer_frames": args.transfer_frames,
+                "transfer_scale_rewards": args.transfer_scale_rewards,
                 "eval_episodes": cfg.eval_episodes, "eval_seed": cfg.seed + 1, "radius": SUCCESS_RADIUS,
                 "algos": args.algos}
     (run_dir / "config.json").write_text(json.dumps(peer_cfg, indent=1))
@@ -414,6 +421,9 @@ def main(argv=None):
                    help="env frames for AIRL and for GAIL each (default: the recipe's IRL budget)")
     p.add_argument("--transfer-frames", type=int, default=d.transfer_batches * d.episodes_per_batch * d.max_steps,
                    help="frames of the fresh PPO on AIRL's reward (default: the recipe's transfer budget; 0: skip)")
+    p.add_argument("--transfer-scale-rewards", action="store_true",
+                   help="fresh PPO's rewards through SB3's VecNormalize(norm_obs=False, norm_reward=True, gamma): "
+                        "divided by the running std of their discounted returns, as the recipe's --scale-rewards")
     p.add_argument("--algos", default="airl,gail", help="comma-separated: airl, gail")
     p.add_argument("--record-episodes", type=int, default=d.record_episodes)
     p.add_argument("--noise", type=float, default=d.noise)
