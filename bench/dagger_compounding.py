@@ -96,7 +96,7 @@ def plot_seeds(runs: dict, path: Path, *, target: float, title: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from rlblocks.recipes.dagger_pointmaze import label_axis
+    from rlblocks.recipes.dagger_pointmaze import label_axis, save_success_figure
 
     fig, ax = plt.subplots(figsize=(7, 5))
     colours = dict(zip(METHODS, ("tab:blue", "tab:orange", "tab:green", "tab:red"), strict=True))
@@ -113,18 +113,7 @@ def plot_seeds(runs: dict, path: Path, *, target: float, title: str) -> Path:
     expert = sum(run["expert"] for run in runs.values()) / len(runs)
     ax.axhline(target * expert, color="grey", linestyle="--", linewidth=1, label=f"{target:.0%} of the expert")
     label_axis(ax, [n for run in runs.values() for name in METHODS for n, _ in run[name]])
-    ax.set_ylim(-0.03, 1.03)
-    ax.set_ylabel("success rate")
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.tight_layout()
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_success_figure(fig, ax, path, title=title)
 
 
 def main() -> None:

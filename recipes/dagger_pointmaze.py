@@ -143,6 +143,14 @@ def plot_success(curves: dict, path: Path, *, target: float, title: str) -> Path
                 label=label)
     ax.axhline(target, color="grey", linestyle="--", linewidth=1, label=f"target {target:.0%}")
     label_axis(ax, [n for x, _ in curves.values() for n in x])
+    return save_success_figure(fig, ax, path, title=title)
+
+
+def save_success_figure(fig, ax, path: Path, *, title: str) -> Path:
+    """Finish a success-vs-labels figure (y range, labels, grid, the legend below the axes) and write it to
+    ``path`` through a temporary name (renamed into place)."""
+    import matplotlib.pyplot as plt
+
     ax.set_ylim(-0.03, 1.03)
     ax.set_ylabel("success rate")
     ax.set_title(title, fontsize=9)
