@@ -266,17 +266,25 @@ def pointmaze_runs(seeds: list[int], folder: Path, jobs: int, extra: list[str]) 
 
 
 def pointmaze_table(runs: list[dict]) -> str:
-    head = ["seed", "reward argmax to goal cell", "within 1 cell", "fresh PPO on learned reward", "expert",
+    head = ["seed", "reward argmax to goal cell", "within 1 cell", "fresh PPO on learned reward",
+            "transfer runs: learned return / demos' (kept)", "expert",
             "transfer / expert", "IRL policy", "gap first", "gap last (mean of 5)", "noise floor",
             "frames IRL + transfer", "wall s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     def pct(r, key):
         return f"{r[key]:.0%}" if key in r else "not run"
 
+    def restarts(r):
+        runs, demo = r.get("transfer_restarts"), r.get("transfer_demo_learned_return")
+        if not runs or not demo:
+            return "not run" if not runs else str(len(runs))
+        fractions = " / ".join(f"{x['learned_return'] / demo:.2f}" for x in runs)
+        return f"{fractions} (run {r['transfer_kept']})"
+
     for r in runs:
         lines.append("| " + " | ".join([
             str(r["seed"]), f"{r['reward_peak_to_goal']:.2f}", "yes" if r["reward_peak_to_goal"] <= 1.0 else "no",
-            pct(r, "transfer_success_rate"), pct(r, "expert_success_rate"),
+            pct(r, "transfer_success_rate"), restarts(r), pct(r, "expert_success_rate"),
             f"{r['transfer_vs_expert']:.2f}" if "transfer_vs_expert" in r else "not run", pct(r, "irl_success_rate"),
             f"{r['feature_gap_first']:.1f}", f"{r['feature_gap_last']:.1f}",
             f"{r['feature_gap_noise']:.1f}", f"{r['frames']:,} + {r.get('transfer_frames', 0):,}",

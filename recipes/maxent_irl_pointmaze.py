@@ -26,8 +26,9 @@ reward (the env's own kept as ``true_reward``, never trained on; with ``--backen
 labels each batch in this process instead).
 
 Then the claim is checked: a fresh PPO agent is trained on the learned reward alone (``--transfer-batches``, env
-reward removed; ``--transfer-restarts K``: K fresh agents, the one of the highest learned return kept, a choice that
-reads the learned reward alone) and evaluated with the IRL policy and the expert (success = at the goal at the
+reward removed; ``--transfer-restarts K``: up to K fresh agents, ending at the first whose learned return reaches
+``--transfer-stop`` of the demonstrations' under the same frozen reward, the one of the highest learned return kept:
+choices that read the learned reward alone) and evaluated with the IRL policy and the expert (success = at the goal at the
 episode's end, deterministic actions). Outputs: CSV logs, ``summary.json`` and a PNG with the learned reward over
 the maze (goal and argmax marked), the feature-expectation gap against its noise floor (the gap a policy equal to
 the expert would show with as many episodes), and the success rates.
@@ -100,8 +101,12 @@ class Config:
                                  range="[0, inf)")
     transfer_log_std: float = flag(-0.5, "initial log-std of that fresh PPO's actor (the IRL actor's: -0.5)",
                                    range="[-5, 1]")
-    transfer_restarts: int = flag(1, "fresh PPO runs on the learned reward; the one of the highest learned return "
-                                  "(mean of its last 5 batches) is kept and evaluated", range="[1, inf)")
+    transfer_restarts: int = flag(6, "at most this many fresh PPO runs on the learned reward, stopping at the first "
+                                  "that reaches --transfer-stop; the one of the highest learned return (mean of its "
+                                  "last 5 batches) is kept and evaluated", range="[1, inf)")
+    transfer_stop: float = flag(0.5, "a transfer run whose learned return reaches this fraction of the "
+                                "demonstrations' (under the same frozen reward) ends the restarts (inf: run all)",
+                                range="(0, inf]")
     eval_episodes: int = flag(20, "deterministic evaluation episodes (each policy, expert)", range="[0, inf)",
                               shapes_run=False)
     backend: str = flag("direct", BACKEND_HELP, check=valid_backend, shapes_run=False)
@@ -232,6 +237,14 @@ def best_restart(runs: list) -> int:
     if not runs:
         raise ValueError("best_restart: no runs to choose from")
     return max(range(len(runs)), key=lambda i: (runs[i]["learned_return"], -i))
+
+
+def reaches(learned_return: float, demo_return: float, fraction: float) -> bool:
+    """Whether a transfer run's learned return reaches ``fraction`` of the demonstrations' (``demo - (1 - fraction)
+    |demo|``, so that a negative demonstration return is handled the same way): the restarts' stopping rule. On the
+    10-seed U-maze run the runs that learned the task read 0.95-1.12 of the demonstrations' learned return and the
+    ones parked on a plateau 0.12-0.21, hence the default 0.5."""
+    return learned_return >= demo_return - (1.0 - fraction) * abs(demo_return)
 
 
 def make_ppo(cfg: Config, actor, critic):
@@ -414,7 +427,7 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
     from torchrl.record.loggers import CSVLogger
 
     from rlblocks.imitation import GOAL_ENV_KEY_MAP, load_lerobot, pointmaze_expert
-    from rlblocks.imitation.maxent_irl_continuous import maxent_irl_continuous
+    from rlblocks.imitation.maxent_irl_continuous import discounted_returns, maxent_irl_continuous
     from rlblocks.imitation.maxent_irl_features import LinearReward
 
     demos = load_lerobot(root, key_map=GOAL_ENV_KEY_MAP)
@@ -515,6 +528,10 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
             collector.shutdown()
             return float(np.mean(returns[-5:]))
 
+        # the restarts' stopping rule reads the learned reward alone: the demonstrations' undiscounted learned
+        # return, on the same frozen reward and horizon as a transfer run's
+        with torch.no_grad():
+            demo_return = float(discounted_returns(demos, reward, gamma=1.0).mean())
         runs, kept = [], None
         for k in range(cfg.transfer_restarts):
             if k:  # another fresh agent and env seed (run 0 is the single run of --transfer-restarts 1)
@@ -533,10 +550,13 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
                         "critic": {n: t.clone() for n, t in value.state_dict().items()}}
             elif best_restart(runs) == 0:
                 kept = None
+            if reaches(entry["learned_return"], demo_return, cfg.transfer_stop):
+                break
         if kept is not None:  # a later restart won: it becomes the transfer agent (checkpointed, evaluated)
             fresh_actor.load_state_dict(kept["actor"])
             fresh_critic.load_state_dict(kept["critic"])
-        transfer = {"batches": cfg.transfer_batches, "restarts": runs, "kept": best_restart(runs)}
+        transfer = {"batches": cfg.transfer_batches, "restarts": runs, "kept": best_restart(runs),
+                    "demo_learned_return": demo_return}
         checkpoint("transfer", transfer=transfer)
     seconds = time.perf_counter() - start
     gap = metrics["feature_gap"]
@@ -547,7 +567,8 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
     peak = reward_peak(reward, cfg)
     k = min(5, cfg.iterations)
     frames_irl = cfg.iterations * cfg.policy_steps * cfg.episodes_per_batch * cfg.max_steps
-    frames_transfer = cfg.transfer_restarts * cfg.transfer_batches * cfg.episodes_per_batch * cfg.max_steps  # all runs
+    runs_done = len(transfer["restarts"]) if transfer and "restarts" in transfer else int(cfg.transfer_batches > 0)
+    frames_transfer = runs_done * cfg.transfer_batches * cfg.episodes_per_batch * cfg.max_steps  # all runs
     summary = {"seed": cfg.seed, "demos": n_demos, "demo_frames": len(demos), "seconds": seconds,
                "irl_seconds": irl_seconds, "iterations": cfg.iterations, "frames": frames_irl,
                "transfer_frames": frames_transfer, "total_frames": frames_irl + frames_transfer,
@@ -565,6 +586,8 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
         summary["feature_gap_best"] = float(gap[metrics["is_best"].bool()].squeeze())
     if transfer and "restarts" in transfer:
         summary["transfer_restarts"], summary["transfer_kept"] = transfer["restarts"], transfer["kept"]
+        if "demo_learned_return" in transfer:
+            summary["transfer_demo_learned_return"] = transfer["demo_learned_return"]
     if cfg.eval_episodes:
         eval_env = make_env(cfg, cfg.seed + 1)
         runs = [("irl", actor), ("expert", pointmaze_expert(eval_env))]

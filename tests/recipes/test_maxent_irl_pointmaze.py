@@ -23,7 +23,9 @@ def test_maxent_irl_pointmaze_tiny(tmp_path):
     assert demos.shape == (80,) and demos["episode"].unique().tolist() == [0, 1]
     goal = demos["observation"][:, 4:6]  # the goal cell (3, 3) is centred at (1, -1); the env jitters it by 0.25
     assert demos["observation"].shape == (80, 6) and (goal - torch.tensor([1.0, -1.0])).abs().max() <= 0.25
-    assert summary["demos"] == 2 and summary["frames"] == 3 * 2 * 40 and summary["transfer_frames"] == 2 * 2 * 40
+    assert summary["demos"] == 2 and summary["frames"] == 3 * 2 * 40
+    restarts = len(summary["transfer_restarts"])  # the default --transfer-restarts 6, ended by --transfer-stop
+    assert 1 <= restarts <= 6 and summary["transfer_frames"] == restarts * 2 * 2 * 40
     assert summary["expert_success_rate"] == 1.0 and summary["expert_return"] > 0  # the goal is one cell away
     assert 0.0 <= summary["irl_success_rate"] <= 1.0 and math.isfinite(summary["irl_return"])
     assert 0.0 <= summary["bc_success_rate"] <= 1.0 and 0.0 <= summary["transfer_success_rate"] <= 1.0
@@ -229,9 +231,17 @@ def test_best_restart_keeps_the_highest_learned_return():
         maxent_irl_pointmaze.best_restart([])
 
 
+def test_reaches_is_a_fraction_of_the_demonstrations_learned_return():
+    reaches = maxent_irl_pointmaze.reaches
+    assert reaches(50.0, 100.0, 0.5) and not reaches(49.9, 100.0, 0.5)
+    assert reaches(-150.0, -100.0, 0.5) and not reaches(-150.1, -100.0, 0.5)  # half as good below zero: -150
+    assert reaches(0.0, 0.0, 0.5) and not reaches(-1e-6, 0.0, 0.5)
+    assert not reaches(1e9, 100.0, float("inf")) and not reaches(1e9, 0.0, float("inf"))  # inf: never stop
+
+
 RESTART_TINY = ["--start", "3,2", "--goal", "3,3", "--max-steps", "40", "--record-episodes", "2", "--iterations",
                 "1", "--policy-steps", "1", "--episodes-per-batch", "2", "--epochs", "1", "--minibatch-size", "40",
-                "--hidden", "16", "--eval-episodes", "1", "--transfer-batches", "6"]
+                "--hidden", "16", "--eval-episodes", "1", "--transfer-batches", "6", "--transfer-restarts", "1"]
 
 
 def learned_returns(path: Path) -> list:
@@ -247,8 +257,8 @@ def test_transfer_restarts_keep_the_run_of_the_highest_learned_return(tmp_path, 
     (checkpointed and evaluated) is the one best_restart picks from the learned returns."""
     one = maxent_irl_pointmaze.main([*RESTART_TINY, "--out-dir", str(tmp_path / "one")])
     demos = ["--dataset", str(tmp_path / "one" / "demos")]  # the same demonstrations
-    two = maxent_irl_pointmaze.main([*RESTART_TINY, *demos, "--transfer-restarts", "2", "--out-dir",
-                                     str(tmp_path / "two")])
+    two = maxent_irl_pointmaze.main([*RESTART_TINY, *demos, "--transfer-restarts", "2", "--transfer-stop", "inf",
+                                     "--out-dir", str(tmp_path / "two")])
     ret_one = learned_returns(tmp_path / "one" / "transfer" / "metrics.csv")
     assert len(ret_one) == 6 and ret_one == learned_returns(tmp_path / "two" / "transfer" / "metrics.csv")
     ret_two = learned_returns(tmp_path / "two" / "transfer" / "metrics_restart1.csv")
@@ -266,10 +276,41 @@ def test_transfer_restarts_keep_the_run_of_the_highest_learned_return(tmp_path, 
         return torch.load(tmp_path / name / "checkpoint.pt", weights_only=False)["modules"]["fresh_actor"]
 
     monkeypatch.setattr(maxent_irl_pointmaze, "best_restart", lambda runs: len(runs) - 1)  # always the last run
-    maxent_irl_pointmaze.main([*RESTART_TINY, *demos, "--transfer-restarts", "2", "--out-dir", str(tmp_path / "last")])
+    maxent_irl_pointmaze.main([*RESTART_TINY, *demos, "--transfer-restarts", "2", "--transfer-stop", "inf",
+                               "--out-dir", str(tmp_path / "last")])
     first, last = agent("one"), agent("last")
     assert any(not torch.equal(first[k], last[k]) for k in first)  # run 1's agent replaced run 0's
     for k, v in agent("two").items():
         torch.testing.assert_close(v, (first, last)[kept][k], rtol=0, atol=0)
     with pytest.raises(SystemExit, match=r"--transfer-restarts 1 \(saved run: 2\)"):
         maxent_irl_pointmaze.main([*RESTART_TINY, *demos, "--resume", "true", "--out-dir", str(tmp_path / "two")])
+
+
+def test_transfer_restarts_stop_at_the_first_run_that_reaches_the_demonstrations(tmp_path, monkeypatch):
+    """The restarts end at the first run for which ``reaches`` holds; the demonstrations' learned return it is given
+    equals the frozen reward summed over every demonstration frame, divided by the episodes."""
+    from rlblocks.imitation import GOAL_ENV_KEY_MAP, load_lerobot
+    from rlblocks.imitation.maxent_irl_features import LinearReward
+
+    calls = []
+
+    def reaches(learned, demo, fraction):
+        calls.append((learned, demo, fraction))
+        return len(calls) == 2  # the second run reaches it
+
+    monkeypatch.setattr(maxent_irl_pointmaze, "reaches", reaches)
+    out = maxent_irl_pointmaze.main([*RESTART_TINY[:-2], "--transfer-restarts", "4", "--transfer-stop", "0.7",
+                                     "--out-dir", str(tmp_path / "run")])
+    runs = out["transfer_restarts"]
+    assert len(calls) == len(runs) == 2 and out["transfer_frames"] == 2 * 6 * 2 * 40
+    assert [c[0] for c in calls] == [r["learned_return"] for r in runs] and {c[2] for c in calls} == {0.7}
+    cfg = maxent_irl_pointmaze.parse_config(maxent_irl_pointmaze.Config, RESTART_TINY, prog="t", description="")
+    reward = LinearReward(maxent_irl_pointmaze.rbf_features(cfg))
+    saved = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)["modules"]["reward"]
+    reward.load_state_dict(saved)
+    demos = load_lerobot(tmp_path / "run" / "demos", key_map=GOAL_ENV_KEY_MAP)
+    every = demos[:]
+    with torch.no_grad():
+        total = reward(every["observation"], every["action"]).sum().item()
+    assert calls[0][1] == pytest.approx(total / len(demos.meta.episodes), rel=1e-5)
+    assert out["transfer_demo_learned_return"] == calls[0][1] == calls[1][1]
