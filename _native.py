@@ -6,20 +6,29 @@ its file (with the ``#include "..."`` headers of this folder, e.g. ``splitmix64.
 and flags to ``build``. The extension's name is a hash of that text, the flags, torch's version and the CPU's flags,
 so torch's extension cache (``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``) builds anew when any of
 them changes (``-march=native``) and otherwise loads the build of an earlier process in about a second.
+
+A kernel that needs nothing of torch's C++ API (it reads and writes raw arrays) is a plain shared library instead
+(``planning/lqr_doubling.cpp``): :class:`SharedLibrary` compiles it with the system's C++ compiler, without torch's
+headers (~4 s of CPU instead of ~35 s for a torch extension), into ``RLBLOCKS_NATIVE_DIR`` (default
+``~/.cache/rlblocks/native``) under a name hashed the same way, and loads it with ``ctypes``.
 """
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
+import os
 import platform
 import re
 import shutil
+import subprocess
+import tempfile
 from pathlib import Path
 
 import torch
 
-__all__ = ["EXTENSIONS", "HEADERS", "LazyExtension", "arm_index_error", "build", "native_available", "random_keys",
-           "read_source"]
+__all__ = ["EXTENSIONS", "HEADERS", "LazyExtension", "SharedLibrary", "arm_index_error", "build", "compiler",
+           "native_available", "random_keys", "read_source"]
 
 HEADERS = Path(__file__).parent  # where the kernels' shared headers (``splitmix64.h``) live
 _LOCAL_INCLUDE = re.compile(r'^#include "([^"]+)"[ \t]*$', re.MULTILINE)
@@ -37,6 +46,14 @@ def native_available() -> bool:
     """Whether the kernels can be built here: Linux with a C++ compiler and ninja on the PATH."""
     return platform.system() == "Linux" and shutil.which("ninja") is not None and \
         (shutil.which("c++") is not None or shutil.which("g++") is not None)
+
+
+def compiler() -> str | None:
+    """The C++ compiler a :class:`SharedLibrary` uses (``$CXX``, else ``c++`` or ``g++`` on the PATH), or None."""
+    for name in (os.environ.get("CXX"), "c++", "g++"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
 
 
 def _cpu_signature() -> str:
@@ -112,3 +129,51 @@ def arm_index_error(action, row: int, num_arms: int, batch_shape) -> ValueError:
     """The kernels' error for an arm index outside ``[0, K)`` at flat instance ``row`` of ``action``."""
     return ValueError(f"action {int(action.reshape(-1)[row])} at instance {row} (flat index into batch_size "
                       f"{tuple(batch_shape)}) is not an arm index in [0, {num_arms})")
+
+
+class SharedLibrary:
+    """A plain C++ kernel (``extern "C"`` functions over raw arrays, no torch headers), compiled at the first call
+    and then held: ``lib()`` is the ``ctypes.CDLL``. The build goes to a temporary name in the cache folder and is
+    renamed into place, so concurrent processes and an interrupted build never leave a half-written library; a later
+    process loads the cached one. ``what`` and ``fallback`` name the feature and its alternative in the error raised
+    when no compiler is found or the build fails."""
+
+    def __init__(self, name: str, source: str | Path, flags: list[str], *, what: str, fallback: str) -> None:
+        self.name, self.source, self.flags = name, Path(source), list(flags)
+        self.what, self.fallback = what, fallback
+        self.lib = None
+
+    @staticmethod
+    def cache_dir() -> Path:
+        if os.environ.get("RLBLOCKS_NATIVE_DIR"):
+            return Path(os.environ["RLBLOCKS_NATIVE_DIR"])
+        return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "rlblocks" / "native"
+
+    def __call__(self) -> ctypes.CDLL:
+        if self.lib is None:
+            self.lib = ctypes.CDLL(str(self.build()))
+        return self.lib
+
+    def build(self) -> Path:
+        """The library's path, compiled now unless the cache holds it."""
+        cxx = compiler()
+        if cxx is None or platform.system() != "Linux":
+            raise RuntimeError(f"{self.what} compiles a C++ kernel on first use and needs Linux and a C++ compiler "
+                               f"(c++ or g++ on the PATH, or $CXX); {self.fallback}")
+        source = read_source(self.source)
+        key = hashlib.sha1("\0".join([source, *self.flags, cxx, _cpu_signature()]).encode()).hexdigest()[:12]
+        folder = self.cache_dir()
+        path = folder / f"{self.name}_{key}.so"
+        if path.is_file():
+            return path
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=folder, prefix=f".{self.name}-") as tmp:
+            src, out = Path(tmp) / f"{self.name}.cpp", Path(tmp) / f"{self.name}.so"
+            src.write_text(source)
+            proc = subprocess.run([cxx, *self.flags, "-shared", "-fPIC", "-o", str(out), str(src)],
+                                  capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise RuntimeError(f"{self.what}: compiling {self.source.name} failed ({cxx}, exit "
+                                   f"{proc.returncode}):\n{proc.stderr[-2000:]}\n{self.fallback}")
+            os.replace(out, path)
+        return path

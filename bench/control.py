@@ -108,22 +108,34 @@ def bench_lqr(args, control) -> list[list]:
             Ks.append(np.linalg.solve(d + b.T @ P @ b, b.T @ P @ a))
         return np.stack(Ks)
 
-    fns = {"rlblocks lqr (batched)": synced(lambda: lqr(Ad, Bd, Cd, Dd), args.device),
-           "scipy solve_discrete_are loop": scipy_loop}
+    ours = {"rlblocks lqr (default)": "auto"}  # auto: the native doubling kernel on a CPU (float64), torch elsewhere
+    if Ad.device.type == "cpu":
+        ours["rlblocks lqr, backend='torch'"] = "torch"
+    fns = {name: synced(lambda b=b: lqr(Ad, Bd, Cd, Dd, backend=b), args.device) for name, b in ours.items()}
+    fns["scipy solve_discrete_are loop"] = scipy_loop
     if control is not None:
         backend = "slycot" if _has("slycot") else "scipy"
         fns[f"python-control dlqr loop ({backend})"] = lambda: np.stack(
             [control.dlqr(a, b, c, d)[0] for a, b, c, d in zip(An, Bn, Cn, Dn, strict=True)])
     out, times = rounds(fns, args.repeats)
-    sol = out.pop("rlblocks lqr (batched)").cpu()
     K_ref = out["scipy solve_discrete_are loop"]
-    rho = torch.linalg.eigvals(A - B @ sol["K"]).abs().amax().item()
-    ours_w, ours_c = med(times["rlblocks lqr (batched)"], 0), med(times["rlblocks lqr (batched)"], 1)
-    rows = [[f"LQR {args.batch} x (n={args.n}, m={args.m})", f"rlblocks lqr (batched, {args.device})", ours_w, ours_c,
-             "", "",
-             f"{(sol['K'].numpy() - K_ref).__abs__().max():.1e}",
-             f"{sol['iterations'].max().item()} doubling steps, DARE residual {sol['residual'].max().item():.0e}, "
-             f"closed-loop rho {rho:.3f}"]]
+    first = next(iter(ours))
+    ours_w, ours_c = med(times[first], 0), med(times[first], 1)
+    scipy_c = med(times["scipy solve_discrete_are loop"], 1)
+    rows = []
+    for i, name in enumerate(ours):
+        sol = out.pop(name).cpu()
+        rho = torch.linalg.eigvals(A - B @ sol["K"]).abs().amax().item()
+        w, c = med(times[name], 0), med(times[name], 1)
+        kind = ("native doubling kernel" if ours[name] == "auto" and Ad.device.type == "cpu" and Ad.dtype ==
+                torch.float64 else "batched torch")
+        rows.append([f"LQR {args.batch} x (n={args.n}, m={args.m})" if i == 0 else "",
+                     f"{name} ({kind}, {args.device})", w, c, "", "",
+                     f"{(sol['K'].numpy() - K_ref).__abs__().max():.1e}",
+                     f"{sol['iterations'].max().item()} doubling steps, DARE residual "
+                     f"{sol['residual'].max().item():.0e}, closed-loop rho {rho:.3f}"
+                     + ("" if i == 0 else f"; scipy / this (CPU) {scipy_c / c:.1f}x, this / default "
+                        f"{c / ours_c:.2f}x")])
     for name, K in out.items():
         w, c = med(times[name], 0), med(times[name], 1)
         rows.append(["", name, w, c, w / ours_w, c / ours_c, f"{np.abs(K - K_ref).max():.1e}", "reference"

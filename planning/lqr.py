@@ -38,6 +38,7 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from .linalg import mT, mv, sym
+from .lqr_doubling import BACKENDS, doubling
 
 __all__ = ["lqr", "dare_residual"]
 
@@ -159,6 +160,7 @@ def lqr(
     method: str = "doubling",
     tol: float | None = None,
     max_iters: int | None = None,
+    backend: str = "auto",
 ) -> TensorDict:
     """Solve a batch of LQR problems (module docstring for the cost, the recursion and the references).
 
@@ -176,7 +178,12 @@ def lqr(
         tol, max_iters: infinite-horizon stopping rule ``max |P_{k+1} - P_k| <= tol max(1, max |P_{k+1}|)``
             (default tol 1e-13 in float64, 1e-6 in float32; max_iters 100 doubling / 100_000 Riccati steps). The
             doubling uses ``max(1, max_i |P_ii|)`` (the same for a PSD P) and stops a step sooner when its bound on
-            ``max |P* - P_k|`` (from ``A_k``, see ``_doubling``) meets the same threshold.
+            ``max |P* - P_k|`` (from ``A_k``, see :func:`rlblocks.planning.lqr_doubling.doubling`) meets the same
+            threshold.
+        backend: the doubling's implementation: ``"auto"`` (default: the C++ kernel for float64 CPU inputs, where
+            it builds; else torch), ``"torch"`` (batched torch calls, any device and dtype) or ``"native"`` (see
+            :mod:`rlblocks.planning.lqr_doubling`). The results agree to rounding. The doubling is not
+            differentiable; ``method="riccati"`` is.
 
     Returns:
         A TensorDict with batch size ``[*B]`` holding, for a finite horizon, ``K [*B, T, m, n]``, ``k [*B, T, m]``
@@ -207,8 +214,10 @@ def lqr(
     if (g <= 0).any() or (g > 1).any():
         raise ValueError(f"gamma must lie in (0, 1]; got {gamma}")
     g = g.expand(batch).clone()
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}; got {backend!r}")
     if horizon is None:
-        return _infinite(x, batch, g, method, tol, max_iters)
+        return _infinite(x, batch, g, method, tol, max_iters, backend)
     return _finite(x, batch, g, horizon)
 
 
@@ -246,7 +255,7 @@ def _relative_residual(ric: Tensor, P: Tensor) -> Tensor:
     return (ric - P).abs().amax((-1, -2)) / P.abs().amax((-1, -2)).clamp_min(1.0)
 
 
-def _infinite(x: dict, batch, g: Tensor, method: str, tol, max_iters) -> TensorDict:
+def _infinite(x: dict, batch, g: Tensor, method: str, tol, max_iters, backend: str) -> TensorDict:
     A, B, C, D, N = x["A"], x["B"], x["C"], x["D"], x.get("N")
     tol = (1e-13 if A.dtype == torch.float64 else 1e-6) if tol is None else tol
     iters = torch.zeros(batch, dtype=torch.long, device=A.device)
@@ -275,7 +284,7 @@ def _infinite(x: dict, batch, g: Tensor, method: str, tol, max_iters) -> TensorD
         flat = (-1, *A.shape[-2:])
         # on a CPU, chunks of 512 systems keep each step's working set (~10 KB a system) near the L2 cache
         chunk = _CPU_CHUNK if A.device.type == "cpu" else max(1, Hk.numel())
-        parts = [_doubling(*xs, tol, max_iters) for xs in zip(
+        parts = [doubling(*xs, tol, max_iters, backend=backend) for xs in zip(
             *(v.reshape(flat).split(chunk) for v in (mT(Ak), Gk, Hk)), strict=True)]
         Hk, done, iters = (torch.cat(v) for v in zip(*parts, strict=True))
         P, done, iters = sym(Hk).reshape(A.shape), done.reshape(batch), iters.reshape(batch)
@@ -305,79 +314,6 @@ def _infinite(x: dict, batch, g: Tensor, method: str, tol, max_iters) -> TensorD
     out = _stationary(x, P, g, iters, batch)
     _check_closed_loop(x, g, out["K"], done, method, tol, max_iters, batch)
     return out
-
-
-def _doubling(AT: Tensor, G: Tensor, H: Tensor, tol: float, max_iters: int) -> tuple[Tensor, Tensor, Tensor]:
-    """The doubling iteration on flat ``[N, n, n]`` inputs ``A^T, G, H``; returns ``(H, done, iterations)``.
-
-    ``A_{k+1} = A_k W^-1 A_k``, ``G_{k+1} = G_k + A_k W^-1 G_k A_k^T``, ``H_{k+1} = H_k + A_k^T H_k W^-1 A_k`` with
-    ``W = I + G_k H_k``. A system stops when ``max |H_{k+1} - H_k| <= tol s`` or, a step sooner, when a bound on
-    ``max |H* - H_k|`` is (``s = max(1, max_i |H_ii|)``, which is ``max(1, max |H|)`` for a PSD ``H``); stopped (and
-    overflowed) systems leave the batch, so each system's result is that of a solve of it alone, and the last
-    steps, which few systems need, cost little.
-    """
-    N, n = H.shape[:2]
-    H_out, done = H.clone(), torch.zeros(N, dtype=torch.bool, device=H.device)
-    iters = torch.zeros(N, dtype=torch.long, device=H.device)
-    if N == 0:
-        return H_out, done, iters
-    idx = torch.arange(N, device=H.device)  # the systems still iterating
-    # [A_k^T; G_k] in one C-contiguous [N, 2n, n] tensor: its transpose [A_k | G_k] is the column-major right-hand
-    # side LAPACK wants
-    AG, Hk = torch.cat([AT, G], -2), H
-    eye = torch.eye(n, dtype=H.dtype, device=H.device)
-
-    def leave(stop: Tensor, H_now: Tensor, steps: int, converged: Tensor | None = None) -> Tensor | None:
-        """Store the stopping systems' H and step count; returns the mask of those that go on (None: none does)."""
-        nonlocal idx
-        iters[idx[stop]] = steps
-        H_out[idx[stop]] = H_now[stop]
-        done[idx[stop]] = stop[stop] if converged is None else converged[stop]
-        keep = ~stop
-        idx = idx[keep]
-        return keep if idx.numel() else None
-
-    for step in range(max_iters + 1):
-        AkT = AG[:, :n]
-        ATH = torch.bmm(AkT, Hk)
-        # H* - H_k <= A_k^T H* A_k (PSD order), so max |H* - H_k| <= max_i (A_k^T H* A_k)_ii
-        # <= max_i (A_k^T H_k A_k)_ii + a^2 ||H_k||_F / (1 - a), a = ||A_k||_F^2 (H* <= H_k / (1 - a) in that term);
-        # the first term is <= a ||H_k||_F <= a n s for a PSD H_k, so it is computed only once that could meet tol
-        a = torch.linalg.vector_norm(AkT, dim=(-1, -2)).square_()
-        if bool((a <= 1e4 * tol / n).any()):
-            scale = Hk.diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp_min_(1.0)
-            tail = a * a * torch.linalg.matrix_norm(Hk) / (1 - a).clamp_min_(0.0)
-            bound = (ATH * AkT).sum(-1).amax(-1).add_(tail)
-            stop = (bound <= tol * scale) & (a < 1)  # (1 - a) <= 0 gives inf or NaN: never stops here
-            if bool(stop.any()):
-                keep = leave(stop, Hk, step)
-                if keep is None:
-                    break
-                AG, Hk, ATH = AG[keep], Hk[keep], ATH[keep]
-                AkT = AG[:, :n]
-        if step == max_iters:
-            leave(torch.ones_like(idx, dtype=torch.bool), Hk, step, torch.zeros_like(idx, dtype=torch.bool))
-            break
-        # W = I + G_k H_k, column-major as LAPACK factors it (in place): the transpose of a row-major I + H_k G_k.
-        # W is singular only after an overflow (NaN follows)
-        LU = torch.baddbmm(eye, Hk, AG[:, n:]).mT
-        piv = torch.empty(LU.shape[:-1], dtype=torch.int32, device=LU.device)
-        torch.linalg.lu_factor_ex(LU, out=(LU, piv, torch.empty(LU.shape[0], dtype=torch.int32, device=LU.device)))
-        XT = torch.linalg.lu_solve(LU, piv, AG.mT).mT  # (W^-1 [A_k | G_k])^T = [X_A^T; X_G^T], contiguous
-        AG_new = torch.bmm(XT, AkT)  # [A_{k+1}^T; (A_k X_G)^T]
-        AG_new[:, n:] = torch.baddbmm(AG[:, n:], AkT.mT, AG_new[:, n:])  # G_{k+1} = G_k + A_k X_G A_k^T
-        dH = torch.bmm(ATH, XT[:, :n].mT)  # H_{k+1} - H_k = A_k^T H_k X_A
-        H_new = dH + Hk
-        scale = H_new.diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp_min_(1.0)
-        ok = dH.abs_().amax((-1, -2)) <= tol * scale
-        stop = ok | ~torch.isfinite(scale)  # an overflowed system (inf / NaN) never converges: it leaves unconverged
-        AG, Hk = AG_new, H_new
-        if bool(stop.any()):
-            keep = leave(stop, Hk, step + 1, ok)
-            if keep is None:
-                break
-            AG, Hk = AG[keep], Hk[keep]
-    return H_out, done, iters
 
 
 def _which(mask: Tensor, batch) -> str:

@@ -44,6 +44,8 @@ def test_lqr_bench_runs_on_the_cpu_device(tmp_path):
     report = control.main(["--device", "cpu", "--problems", "lqr", "--quick", "--batch", "8", "--repeats", "1",
                            "--out", str(out)])
     assert out.read_text() == report + "\n"
-    row = next(line for line in report.splitlines() if "rlblocks lqr (batched, cpu)" in line)
-    assert float(row.split("|")[7]) <= 1e-8  # max abs K - K_scipy
+    rows = [line for line in report.splitlines() if "| rlblocks lqr" in line]
+    assert len(rows) == 2 and "native doubling kernel, cpu" in rows[0] and "batched torch, cpu" in rows[1]
+    for row in rows:
+        assert float(row.split("|")[7]) <= 1e-8  # max abs K - K_scipy
     assert "everything on the CPU" in report and "Pendulum" not in report
