@@ -240,7 +240,8 @@ def seeds_of(text: str) -> list[int]:
     return out
 
 
-def pointmaze_runs(seeds: list[int], folder: Path, jobs: int, extra: list[str]) -> list[dict]:
+def pointmaze_runs(seeds: list[int], folder: Path, jobs: int, extra: list[str],
+                   recipe: str = "maxent-irl-pointmaze") -> list[dict]:
     """Run the recipe once per seed (``jobs`` processes at a time); returns each run's summary.json."""
     folder.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
@@ -249,8 +250,8 @@ def pointmaze_runs(seeds: list[int], folder: Path, jobs: int, extra: list[str]) 
         while pending and len(running) < jobs:
             seed = pending.pop(0)
             out = folder / f"seed{seed}"
-            cmd = [sys.executable, "-m", "rlblocks.recipes.maxent_irl_pointmaze", "--seed", str(seed),
-                   "--out-dir", str(out), *extra]
+            cmd = [sys.executable, "-m", "rlblocks.cli", "run", recipe, "--seed", str(seed), "--out-dir", str(out),
+                   *extra]
             log = open(folder / f"seed{seed}.log", "w")
             running[seed] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log, out)
         time.sleep(2)
@@ -300,7 +301,7 @@ def pointmaze_table(runs: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def pointmaze_plot(runs: list[dict], folder: Path, path: Path) -> Path:
+def pointmaze_plot(runs: list[dict], folder: Path, path: Path, maze: str = "U-maze") -> Path:
     """All seeds: reward-peak distance to the goal, success (transfer, IRL policy, expert), and the gap curves."""
     import csv
 
@@ -311,9 +312,14 @@ def pointmaze_plot(runs: list[dict], folder: Path, path: Path) -> Path:
 
     fig, (ax, bx, cx) = plt.subplots(1, 3, figsize=(15, 4.4))
     seeds = [r["seed"] for r in runs]
-    ax.bar([str(s) for s in seeds], [r["reward_peak_to_goal"] for r in runs],
-           color=["tab:green" if r["reward_peak_to_goal"] <= 1.0 else "tab:red" for r in runs])
+    dist = [r["reward_peak_to_goal"] for r in runs]
+    colors = ["tab:green" if d <= 1.0 else "tab:red" for d in dist]
+    ax.bar([str(s) for s in seeds], dist, color=colors)
+    ax.scatter([str(s) for s in seeds], dist, color=colors, marker="X", s=60, zorder=3)  # visible at 0 too
+    for s, d in zip(seeds, dist, strict=True):
+        ax.annotate(f"{d:.2f}", (str(s), d), textcoords="offset points", xytext=(0, 7), ha="center", fontsize=8)
     ax.axhline(1.0, color="black", ls="--", lw=1, label="one cell")
+    ax.set_ylim(0, max(1.2, 1.15 * max(dist)))
     ax.set_xlabel("seed")
     ax.set_title("learned-reward argmax: distance to the goal cell")
     ax.legend()
@@ -337,7 +343,7 @@ def pointmaze_plot(runs: list[dict], folder: Path, path: Path) -> Path:
     cx.set_yscale("log")
     cx.set_xlabel("IRL iteration")
     cx.set_title("feature gap per seed (dotted: its noise floor)")
-    fig.suptitle(f"MaxEnt IRL from scratch on PointMaze U-maze, {len(runs)} seeds")
+    fig.suptitle(f"MaxEnt IRL from scratch on PointMaze {maze}, {len(runs)} seeds")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -359,15 +365,21 @@ def main():
     p.add_argument("--pointmaze", default=None, help="seeds (0-9 or 0,3,5): run the PointMaze recipe instead")
     p.add_argument("--jobs", type=int, default=1, help="PointMaze runs at a time (processes)")
     p.add_argument("--pointmaze-dir", default=str(Path(tempfile.gettempdir()) / "maxent-irl-pointmaze-bench"))
+    p.add_argument("--pointmaze-recipe", default="maxent-irl-pointmaze",
+                   choices=("maxent-irl-pointmaze", "maxent-irl-pointmaze-medium"), help="the recipe (its maze)")
     p.add_argument("recipe_flags", nargs="*", help="after --: flags for every PointMaze run")
     args = p.parse_args()
     torch.set_num_threads(1)
     if args.pointmaze is not None:
         folder = Path(args.pointmaze_dir)
         start, load = time.perf_counter(), os.getloadavg()[0]
-        runs = pointmaze_runs(seeds_of(args.pointmaze), folder, max(1, args.jobs), args.recipe_flags)
-        png = pointmaze_plot(runs, folder, folder / "maxent_irl_pointmaze_seeds.png")
-        text = (f"Command: `python bench/maxent_irl.py --pointmaze {args.pointmaze} --jobs {args.jobs}"
+        runs = pointmaze_runs(seeds_of(args.pointmaze), folder, max(1, args.jobs), args.recipe_flags,
+                              args.pointmaze_recipe)
+        png = pointmaze_plot(runs, folder, folder / "maxent_irl_pointmaze_seeds.png",
+                             "Medium" if args.pointmaze_recipe.endswith("medium") else "U-maze")
+        recipe = ("" if args.pointmaze_recipe == "maxent-irl-pointmaze"
+                  else f" --pointmaze-recipe {args.pointmaze_recipe}")
+        text = (f"Command: `python bench/maxent_irl.py --pointmaze {args.pointmaze} --jobs {args.jobs}{recipe}"
                 + (f" -- {' '.join(args.recipe_flags)}" if args.recipe_flags else "") + "`; "
                 f"load average (1 min) before / after: {load:.1f} / {os.getloadavg()[0]:.1f} on {os.cpu_count()} "
                 f"cores; "

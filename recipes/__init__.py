@@ -42,6 +42,10 @@ RECIPES: dict[str, tuple[str, str]] = {
         "rlblocks.recipes.maxent_irl_pointmaze",
         "Continuous MaxEnt IRL from LeRobot demos on PointMaze (U-maze): learned reward map, success vs expert (PNG).",
     ),
+    "maxent-irl-pointmaze-medium": (
+        "rlblocks.recipes.maxent_irl_pointmaze",
+        "The same on PointMaze Medium (a goal 7 cells and 4 turns away, behind a wall): reward map, success (PNG).",
+    ),
     "record": (
         "rlblocks.recipes.record",
         "Roll a scripted expert out on FetchReach / PointMaze and write a LeRobot v3.0 dataset.",

@@ -1,8 +1,9 @@
-"""maxent-irl-pointmaze: continuous MaxEnt IRL from LeRobot demonstrations on PointMaze (U-maze), from scratch.
+"""maxent-irl-pointmaze: continuous MaxEnt IRL from LeRobot demonstrations on PointMaze (U-maze, Medium), from scratch.
 
 The scripted expert (``pointmaze_expert``: shortest-path waypoints + PD, Gaussian action noise) is recorded as a
 LeRobot v3.0 dataset (or an existing one is given with ``--dataset``) and read back with ``load_lerobot``. The task
-is ``PointMaze_UMaze-v3`` with the start and goal cells fixed (``--start`` / ``--goal``, row,col of the 5x5 map),
+is ``PointMaze_UMaze-v3`` (``--maze umaze``; ``medium``: ``PointMaze_Medium-v3``, preset
+``maxent-irl-pointmaze-medium``) with the start and goal cells fixed (``--start`` / ``--goal``, row,col of its map),
 ``continuing_task=True`` (the ball may stay at the goal; the env pays 1 per step within 0.45 of it, its success
 test) and ``--max-steps`` steps per episode.
 
@@ -28,8 +29,8 @@ labels each batch in this process instead).
 Then the claim is checked: a fresh PPO agent is trained on the learned reward alone (``--transfer-batches``, env
 reward removed; ``--transfer-restarts K``: up to K fresh agents, ending at the first whose learned return reaches
 ``--transfer-stop`` of the demonstrations' under the same frozen reward, the one of the highest learned return kept:
-choices that read the learned reward alone) and evaluated with the IRL policy and the expert (success = at the goal at the
-episode's end, deterministic actions). Outputs: CSV logs, ``summary.json`` and a PNG with the learned reward over
+choices that read the learned reward alone) and evaluated with the IRL policy and the expert (success = at the goal
+at the episode's end, deterministic actions). Outputs: CSV logs, ``summary.json`` and a PNG with the learned reward over
 the maze (goal and argmax marked), the feature-expectation gap against its noise floor (the gap a policy equal to
 the expert would show with as many episodes), and the success rates.
 
@@ -53,11 +54,23 @@ from rlblocks.recipes._config import BACKEND_HELP, WORKERS_HELP, check_workers, 
 from rlblocks.recipes.checkpoint import load_checkpoint, save_checkpoint, seed_everything
 from rlblocks.recipes.demo_folders import find_dataset
 from rlblocks.recipes.metrics import MetricsCSV
-from rlblocks.recipes.run_dir import RunDir, recipe_name
+from rlblocks.recipes.run_dir import RunDir, default_out_dir, recipe_name
 
 ENV_ID = "PointMaze_UMaze-v3"
-FLAT_ENV_ID = "rlblocks/PointMazeFlat-v3"  # ENV_ID with the goal env's flat observation, for VectorGymEnv
+FLAT_ENV_ID = "rlblocks/PointMazeFlat-v3"  # a maze's goal env with its flat observation, for VectorGymEnv
 UMAZE = [[1, 1, 1, 1, 1], [1, 0, 0, 0, 1], [1, 1, 1, 0, 1], [1, 0, 0, 0, 1], [1, 1, 1, 1, 1]]
+MEDIUM = [[1, 1, 1, 1, 1, 1, 1, 1], [1, 0, 0, 1, 1, 0, 0, 1], [1, 0, 0, 1, 0, 0, 0, 1], [1, 1, 0, 0, 0, 1, 1, 1],
+          [1, 0, 0, 1, 0, 0, 0, 1], [1, 0, 1, 0, 0, 1, 0, 1], [1, 0, 0, 0, 1, 0, 0, 1], [1, 1, 1, 1, 1, 1, 1, 1]]
+#: --maze: the gymnasium-robotics id and its map (gymnasium_robotics.envs.maze.maps; 1 = wall, cells of size 1)
+MAZES = {"umaze": ("PointMaze_UMaze-v3", UMAZE), "medium": ("PointMaze_Medium-v3", MEDIUM)}
+#: The recipes this file runs: name -> the defaults it changes. Medium: a goal 7 cells and 4 turns from the start,
+#: 4 columns to its right behind a wall (a reward of the distance to the goal alone would trap a learner there);
+#: RBFs at the U-maze's spacing (0.5) over its 6 x 6 free area
+PRESETS = {
+    "maxent-irl-pointmaze": {},
+    "maxent-irl-pointmaze-medium": {"maze": "medium", "start": "1,1", "goal": "2,5", "max_steps": 200,
+                                    "rbf_grid": 13},
+}
 SUCCESS_RADIUS = 0.45  # gymnasium-robotics' PointMaze: success and the sparse reward within this of the goal
 
 
@@ -66,8 +79,9 @@ class Config:
     dataset: str = flag("", "LeRobot folder (default OUT_DIR/demos, recorded if missing)")
     record_episodes: int = flag(20, "expert episodes to record when it is missing", range="[1, inf)")
     noise: float = flag(0.1, "std of the expert's action noise when recording", range="[0, inf)")
-    start: str = flag("1,1", "start cell 'row,col' of the U-maze map")
-    goal: str = flag("3,3", "goal cell 'row,col' of the U-maze map")
+    maze: str = flag("umaze", "the PointMaze layout", choices=tuple(MAZES))
+    start: str = flag("1,1", "start cell 'row,col' of the maze's map")
+    goal: str = flag("3,3", "goal cell 'row,col' of the maze's map")
     max_steps: int = flag(150, "steps per episode", range="[1, inf)")
     iterations: int = flag(40, "reward updates (outer loop)", range="[1, inf)")
     policy_steps: int = flag(2, "PPO batches per reward update (inner loop)", range="[1, inf)")
@@ -117,21 +131,32 @@ class Config:
     overwrite: bool = flag(False, "replace the run in --out-dir (only the files this recipe writes)")
 
 
-def maze_map(start: str, goal: str) -> list:
-    """The U-maze map with ``"r"`` (reset) and ``"g"`` (goal) in the given free cells."""
-    m = [row[:] for row in UMAZE]
+def maze_map(start: str, goal: str, maze: str = "umaze") -> list:
+    """The map of ``maze`` (a key of ``MAZES``) with ``"r"`` (reset) and ``"g"`` (goal) in the given free cells."""
+    base = MAZES[maze][1]
+    m = [row[:] for row in base]
     for text, mark in ((start, "r"), (goal, "g")):
-        i, j = (int(v) for v in text.split(","))
-        if not (0 <= i < 5 and 0 <= j < 5) or UMAZE[i][j] == 1:
-            raise SystemExit(f"cell {text!r} is not a free cell of the U-maze {UMAZE}")
+        try:
+            i, j = (int(v) for v in text.split(","))
+        except ValueError:
+            raise SystemExit(f"cell {text!r}: write it as 'row,col'") from None
+        if not (0 <= i < len(base) and 0 <= j < len(base[0])) or base[i][j] == 1:
+            raise SystemExit(f"cell {text!r} is not a free cell of the {maze} map {base}")
         m[i][j] = mark
     return m
 
 
-def cell_center(text: str) -> torch.Tensor:
-    """The (x, y) centre of cell 'row,col' of the 5x5 map (cell size 1)."""
+def cell_center(text: str, maze: str = "umaze") -> torch.Tensor:
+    """The (x, y) centre of cell 'row,col' of ``maze``'s map (gymnasium-robotics' frame: cell size 1, the origin at
+    the map's centre, rows downwards)."""
+    rows, cols = len(MAZES[maze][1]), len(MAZES[maze][1][0])
     i, j = (int(v) for v in text.split(","))
-    return torch.tensor([j - 2.0, 2.0 - i])
+    return torch.tensor([j - (cols - 1) / 2, (rows - 1) / 2 - i])
+
+
+def free_half_width(maze: str) -> float:
+    """Half the side of the maze's free area (inside the outer wall): 1.5 for the 5x5 U-maze, 3 for Medium."""
+    return (len(MAZES[maze][1][0]) - 2) / 2
 
 
 def make_env(cfg: Config, seed: int, reward=None):
@@ -139,7 +164,8 @@ def make_env(cfg: Config, seed: int, reward=None):
     from rlblocks.collectors.learned_reward import LearnedReward
     from rlblocks.envs.goal_env import make_goal_env
 
-    env = make_goal_env(ENV_ID, seed=seed, maze_map=maze_map(cfg.start, cfg.goal), continuing_task=True,
+    env = make_goal_env(MAZES[cfg.maze][0], seed=seed, maze_map=maze_map(cfg.start, cfg.goal, cfg.maze),
+                        continuing_task=True,
                         reset_target=False, max_episode_steps=cfg.max_steps)
     if reward is not None:
         env.append_transform(LearnedReward(reward, original_key="true_reward"))
@@ -147,8 +173,8 @@ def make_env(cfg: Config, seed: int, reward=None):
     return env
 
 
-def flat_pointmaze(**kwargs):
-    """``gymnasium.make(ENV_ID, **kwargs)`` observing ``concat(observation, desired_goal)`` (float32, 6 dims): the
+def flat_pointmaze(maze_id: str = ENV_ID, **kwargs):
+    """``gymnasium.make(maze_id, **kwargs)`` observing ``concat(observation, desired_goal)`` (float32, 6 dims): the
     layout of :func:`make_env` (``make_goal_env``'s) and of the demonstrations, as a Box env for VectorGymEnv."""
     import gymnasium as gym
     import gymnasium_robotics
@@ -163,7 +189,7 @@ def flat_pointmaze(**kwargs):
         def observation(self, obs):
             return np.concatenate([obs["observation"], obs["desired_goal"]]).astype(np.float32)
 
-    return FlatGoal(gym.make(ENV_ID, **kwargs))
+    return FlatGoal(gym.make(maze_id, **kwargs))
 
 
 def make_train_env(cfg: Config, seed: int, copies: int, reward=None):
@@ -177,8 +203,9 @@ def make_train_env(cfg: Config, seed: int, copies: int, reward=None):
 
     if FLAT_ENV_ID not in gym.registry:
         gym.register(FLAT_ENV_ID, entry_point=f"{__name__}:flat_pointmaze")
-    env = VectorGymEnv(FLAT_ENV_ID, copies, maze_map=maze_map(cfg.start, cfg.goal), continuing_task=True,
-                       reset_target=False, max_episode_steps=cfg.max_steps)
+    env = VectorGymEnv(FLAT_ENV_ID, copies, maze_id=MAZES[cfg.maze][0],
+                       maze_map=maze_map(cfg.start, cfg.goal, cfg.maze), continuing_task=True, reset_target=False,
+                       max_episode_steps=cfg.max_steps)
     env.set_seed(seed)
     if reward is not None:
         env = TransformedEnv(env, LearnedReward(reward, original_key="true_reward"))
@@ -268,12 +295,13 @@ def rbf_features(cfg: Config):
     ``--goal-rbf`` one more (plain) RBF of the ball's offset from the goal (observation entries 4, 5)."""
     from rlblocks.imitation.maxent_irl_features import ConcatFeatures, RBFFeatures, StateActionFeatures
 
+    h = free_half_width(cfg.maze)
     if cfg.rbf_frame == "goal":
-        c = cell_center(cfg.goal).tolist()
-        maze = RBFFeatures.grid([-1.5 - c[0], -1.5 - c[1]], [1.5 - c[0], 1.5 - c[1]], [cfg.rbf_grid] * 2,
-                                sigma=3.0 / max(cfg.rbf_grid - 1, 1), dims=[0, 1], normalize=True, relative_to=[4, 5])
+        c = cell_center(cfg.goal, cfg.maze).tolist()
+        maze = RBFFeatures.grid([-h - c[0], -h - c[1]], [h - c[0], h - c[1]], [cfg.rbf_grid] * 2,
+                                sigma=2 * h / max(cfg.rbf_grid - 1, 1), dims=[0, 1], normalize=True, relative_to=[4, 5])
     else:
-        maze = RBFFeatures.grid([-1.5, -1.5], [1.5, 1.5], [cfg.rbf_grid] * 2, dims=[0, 1], normalize=True)
+        maze = RBFFeatures.grid([-h, -h], [h, h], [cfg.rbf_grid] * 2, dims=[0, 1], normalize=True)
     goal = [RBFFeatures(torch.zeros(1, 2), width, dims=[0, 1], relative_to=[4, 5])
             for width in (cfg.goal_rbf, cfg.goal_rbf_wide) if width]
     return StateActionFeatures(ConcatFeatures(maze, *goal) if goal else maze)
@@ -287,7 +315,9 @@ def find_demos(cfg: Config, out: Path, recorded: dict | None = None, replacing: 
 
 
 def _recording(cfg: Config) -> dict:
-    return {"start": cfg.start, "goal": cfg.goal, "max_steps": cfg.max_steps, "noise": cfg.noise, "seed": cfg.seed}
+    maze = {} if cfg.maze == "umaze" else {"maze": cfg.maze}  # the U-maze's recordings predate the flag
+    return {**maze, "start": cfg.start, "goal": cfg.goal, "max_steps": cfg.max_steps, "noise": cfg.noise,
+            "seed": cfg.seed}
 
 
 def record_expert(cfg: Config, root: Path) -> Path:
@@ -312,16 +342,18 @@ def record_expert(cfg: Config, root: Path) -> Path:
 def reward_map(reward, cfg: Config, n: int = 101):
     """The learned reward on an ``n x n`` grid over the maze's (x, y) plane (at rest, the goal at its cell's centre),
     NaN in walls: ``(xx, yy, r)``."""
-    xs = torch.linspace(-2.5, 2.5, n)
+    m = maze_map(cfg.start, cfg.goal, cfg.maze)
+    half = len(m) / 2  # the map's half side (square maps), walls included
+    xs = torch.linspace(-half, half, n)
     xx, yy = torch.meshgrid(xs, xs, indexing="xy")
     obs = torch.zeros(*xx.shape, 6)
     obs[..., 0], obs[..., 1] = xx, yy
-    obs[..., 4:6] = cell_center(cfg.goal)
+    obs[..., 4:6] = cell_center(cfg.goal, cfg.maze)
     with torch.no_grad():
         r = reward(obs, torch.zeros(*xx.shape, 2))
-    wall = torch.tensor([[c == 1 for c in row] for row in maze_map(cfg.start, cfg.goal)])
-    i = ((2.5 - yy) // 1).long().clamp(0, 4)
-    j = ((xx + 2.5) // 1).long().clamp(0, 4)
+    wall = torch.tensor([[c == 1 for c in row] for row in m])
+    i = ((half - yy) // 1).long().clamp(0, len(m) - 1)
+    j = ((xx + half) // 1).long().clamp(0, len(m) - 1)
     return xx, yy, torch.where(wall[i, j], torch.nan, r)
 
 
@@ -342,9 +374,10 @@ def plot(reward, cfg: Config, metrics, summary: dict, path: Path, title: str) ->
 
     _, _, r = reward_map(reward, cfg)
     fig, (ax, bx, cx) = plt.subplots(1, 3, figsize=(15, 4.6), gridspec_kw={"width_ratios": [1.1, 1.2, 0.8]})
-    im = ax.imshow(r.numpy(), origin="lower", extent=(-2.5, 2.5, -2.5, 2.5), cmap="viridis")
+    half = len(MAZES[cfg.maze][1]) / 2
+    im = ax.imshow(r.numpy(), origin="lower", extent=(-half, half, -half, half), cmap="viridis")
     fig.colorbar(im, ax=ax, fraction=0.04)
-    goal, start = cell_center(cfg.goal), cell_center(cfg.start)
+    goal, start = cell_center(cfg.goal, cfg.maze), cell_center(cfg.start, cfg.maze)
     ax.add_patch(matplotlib.patches.Circle(goal.tolist(), 1.0, fill=False, ls="--", color="red", lw=1))
     ax.plot(*goal.tolist(), "*", color="red", markersize=16, markeredgecolor="black", label="true goal (1 cell: --)")
     ax.plot(*start.tolist(), "o", color="white", markersize=11, markeredgecolor="black", label="start")
@@ -403,8 +436,10 @@ def evaluate(cfg: Config, policy, seed: int) -> dict:
 
 
 def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = None) -> dict:
-    cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0], defaults=defaults)
-    maze_map(cfg.start, cfg.goal)  # a bad cell stops here, before anything is written
+    preset = {**PRESETS.get(recipe_name(prog), {}), **(defaults or {})}
+    cfg = parse_config(Config, argv, prog=prog, description=__doc__.splitlines()[0],
+                       defaults=default_out_dir(prog, preset))
+    maze_map(cfg.start, cfg.goal, cfg.maze)  # a bad cell stops here, before anything is written
     check_workers(cfg.backend, cfg.workers)
     if cfg.episodes_per_batch % cfg.workers:
         raise SystemExit(f"--episodes-per-batch {cfg.episodes_per_batch} must be a multiple of --workers "
@@ -560,7 +595,7 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
         checkpoint("transfer", transfer=transfer)
     seconds = time.perf_counter() - start
     gap = metrics["feature_gap"]
-    goal_xy, start_xy = cell_center(cfg.goal), cell_center(cfg.start)
+    goal_xy, start_xy = cell_center(cfg.goal, cfg.maze), cell_center(cfg.start, cfg.maze)
     with torch.no_grad():  # the learned reward at the centres of the goal and start cells (at rest)
         at = torch.cat([torch.stack([goal_xy, start_xy]), torch.zeros(2, 2), goal_xy.expand(2, 2)], -1)
         r_goal, r_start = reward(at).tolist()
@@ -600,7 +635,7 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
         if "transfer_success_rate" in summary:
             summary["transfer_vs_expert"] = summary["transfer_success_rate"] / max(summary["expert_success_rate"],
                                                                                    1e-9)
-    title = (f"MaxEnt IRL from scratch on {ENV_ID} ({n_demos} LeRobot demos, seed {cfg.seed})\nreward peak "
+    title = (f"MaxEnt IRL from scratch on {MAZES[cfg.maze][0]} ({n_demos} LeRobot demos, seed {cfg.seed})\nreward peak "
              f"{summary['reward_peak_to_goal']:.2f} from goal; gap {summary['feature_gap_first']:.1f} -> "
              f"{summary['feature_gap_last']:.1f} (noise {summary['feature_gap_noise']:.1f})"
              + (f"; success fresh PPO on learned reward {summary['transfer_success_rate']:.0%} vs expert "

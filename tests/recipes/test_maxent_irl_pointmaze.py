@@ -314,3 +314,27 @@ def test_transfer_restarts_stop_at_the_first_run_that_reaches_the_demonstrations
         total = reward(every["observation"], every["action"]).sum().item()
     assert calls[0][1] == pytest.approx(total / len(demos.meta.episodes), rel=1e-5)
     assert out["transfer_demo_learned_return"] == calls[0][1] == calls[1][1]
+
+
+def test_medium_preset_puts_start_goal_and_features_where_the_env_has_them(tmp_path):
+    """maxent-irl-pointmaze-medium: PointMaze_Medium-v3 with the start and goal cells at the centres cell_center
+    gives (the env's own placement, read back from the recorded demos), and the RBF grid over its 6 x 6 free area."""
+    out = tmp_path / "medium"
+    summary = maxent_irl_pointmaze.main(
+        ["--record-episodes", "2", "--iterations", "1", "--policy-steps", "1", "--episodes-per-batch", "2",
+         "--epochs", "1", "--minibatch-size", "100", "--hidden", "16", "--eval-episodes", "1", "--transfer-batches",
+         "1", "--transfer-restarts", "1", "--out-dir", str(out)], prog="rlblocks run maxent-irl-pointmaze-medium")
+    cfg = json.loads((out / "rlblocks-run.json").read_text())["config"]
+    assert cfg["maze"] == "medium" and cfg["goal"] == "2,5" and cfg["max_steps"] == 200 and cfg["rbf_grid"] == 13
+    demos = load_lerobot(out / "demos", key_map=KEY_MAP)[:]
+    goal = maxent_irl_pointmaze.cell_center("2,5", "medium")
+    start = maxent_irl_pointmaze.cell_center("1,1", "medium")
+    assert torch.allclose(goal, torch.tensor([1.5, 1.5])) and torch.allclose(start, torch.tensor([-2.5, 2.5]))
+    assert (demos["observation"][:, 4:6] - goal).abs().max() <= 0.25  # the env's goal, jittered by up to 0.25
+    first = demos["observation"][demos["episode"].diff(prepend=torch.tensor([-1])) != 0][:, :2]
+    assert (first - start).abs().max() <= 0.25  # each episode starts in the start cell
+    assert summary["expert_success_rate"] == 1.0 and summary["demo_frames"] == 2 * 200
+    features = maxent_irl_pointmaze.rbf_features(maxent_irl_pointmaze.Config(maze="medium", rbf_grid=13))
+    assert features(demos["observation"][:1]).shape[-1] == 13 * 13 + 2
+    with pytest.raises(SystemExit, match="not a free cell of the medium map"):
+        maxent_irl_pointmaze.maze_map("1,3", "2,5", "medium")  # (1, 3) is a wall of Medium
