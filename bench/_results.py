@@ -1,10 +1,13 @@
 """What the benchmarks share: rewriting one benchmark's generated block of bench/RESULTS.md (leaving the rest of the
-file alone), and the ``--device`` flag."""
+file alone), the ``--device`` flag, and running one measurement in a fresh one-thread child process."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
+import sys
 
 import torch
 
@@ -39,3 +42,20 @@ def parse_device(ap: argparse.ArgumentParser, name: str) -> torch.device:
     if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
         ap.error(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here; pick a smaller index")
     return device
+
+
+def child_result(result: dict) -> None:
+    """In the child: hand ``result`` (JSON values) back to :func:`run_child`."""
+    print("RESULT " + json.dumps(result), flush=True)
+
+
+def run_child(script: str, spec: dict) -> dict:
+    """Run ``script --child SPEC_JSON`` in a fresh Python (one BLAS / OpenMP thread, no progress bars) and return
+    what it passed to :func:`child_result`; raises RuntimeError with the child's stderr tail when it fails."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TQDM_DISABLE="1")
+    proc = subprocess.run([sys.executable, script, "--child", json.dumps(spec)], capture_output=True, text=True,
+                          env=env)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    if proc.returncode or not lines:
+        raise RuntimeError(f"run {spec} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return json.loads(lines[-1][len("RESULT "):])

@@ -46,7 +46,6 @@ import math
 import os
 import shlex
 import statistics
-import subprocess
 import sys
 import time
 
@@ -147,17 +146,16 @@ def child(spec: dict) -> None:
     run = run_ours if spec["library"] == "ours" else run_sb3
     result = run(TASKS[spec["task"]], spec["algo"], spec["seed"], spec["frames"], spec["envs"], spec["eval"],
                  spec["extra"])
-    print("RESULT " + json.dumps(result), flush=True)
+    from _results import child_result
+
+    child_result(result)
 
 
 def launch(spec: dict) -> dict:
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TQDM_DISABLE="1")
-    proc = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)], capture_output=True, text=True,
-                          env=env)
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-    if proc.returncode or not lines:
-        raise RuntimeError(f"run {spec} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
-    return json.loads(lines[-1][len("RESULT "):])
+    """One run in a fresh one-thread process (``_results.run_child``)."""
+    from _results import run_child
+
+    return run_child(__file__, spec)
 
 
 def fmt(xs: list[float], digits: int = 1) -> str:

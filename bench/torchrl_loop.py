@@ -27,7 +27,6 @@ import json
 import math
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -128,17 +127,16 @@ def child(spec: dict) -> None:
     warnings.filterwarnings("ignore")
     torch.set_num_threads(1)
     run = run_rlblocks if spec["kind"] == "rlblocks" else run_torchrl
-    print("RESULT " + json.dumps(run(spec["seed"], spec["frames"], spec["eval"], spec["device"])), flush=True)
+    from _results import child_result
+
+    child_result(run(spec["seed"], spec["frames"], spec["eval"], spec["device"]))
 
 
 def launch(spec: dict) -> dict:
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TQDM_DISABLE="1")
-    proc = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)], capture_output=True, text=True,
-                          env=env)
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-    if proc.returncode or not lines:
-        raise RuntimeError(f"run {spec} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
-    return json.loads(lines[-1][len("RESULT "):])
+    """One run in a fresh one-thread process (``_results.run_child``)."""
+    from _results import run_child
+
+    return run_child(__file__, spec)
 
 
 def mean_sd(xs: list[float], digits: int = 1) -> str:
