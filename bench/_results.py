@@ -24,8 +24,10 @@ def write_block(path: str, *, begin: str, end: str, heading: str, command: str, 
         text = text[:at] + "\n\n" + block + text[at:]
     else:
         text = text.rstrip("\n") + f"\n\n{heading}\n\n{block}\n"
-    with open(path, "w") as f:
+    tmp = f"{path}.tmp"  # renamed into place: an interrupted write leaves the old file whole
+    with open(tmp, "w") as f:
         f.write(text)
+    os.replace(tmp, path)
 
 
 def parse_device(ap: argparse.ArgumentParser, name: str) -> torch.device:
