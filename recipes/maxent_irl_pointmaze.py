@@ -27,8 +27,8 @@ reward (the env's own kept as ``true_reward``, never trained on; with ``--backen
 labels each batch in this process instead).
 
 Then the claim is checked: a fresh PPO agent is trained on the learned reward alone (``--transfer-batches``, env
-reward removed; ``--transfer-restarts K``: up to K fresh agents, ending at the first whose learned return reaches
-``--transfer-stop`` of the demonstrations' under the same frozen reward, the one of the highest learned return kept:
+reward removed; ``--transfer-restarts K``: up to K fresh agents, ending at the first that closes ``--transfer-stop``
+of the way from its first batch's learned return to the demonstrations', the one of the highest learned return kept:
 choices that read the learned reward alone) and evaluated with the IRL policy and the expert (success = at the goal
 at the episode's end, deterministic actions). Outputs: CSV logs, ``summary.json`` and a PNG with the learned reward over
 the maze (goal and argmax marked), the feature-expectation gap against its noise floor (the gap a policy equal to
@@ -118,9 +118,9 @@ class Config:
     transfer_restarts: int = flag(6, "at most this many fresh PPO runs on the learned reward, stopping at the first "
                                   "that reaches --transfer-stop; the one of the highest learned return (mean of its "
                                   "last 5 batches) is kept and evaluated", range="[1, inf)")
-    transfer_stop: float = flag(0.5, "a transfer run whose learned return reaches this fraction of the "
-                                "demonstrations' (under the same frozen reward) ends the restarts (inf: run all)",
-                                range="(0, inf]")
+    transfer_stop: float = flag(0.5, "a transfer run that closes this fraction of the way from its first batch's "
+                                "learned return to the demonstrations' (same frozen reward) ends the restarts (inf: "
+                                "run all)", range="(0, inf]")
     eval_episodes: int = flag(20, "deterministic evaluation episodes (each policy, expert)", range="[0, inf)",
                               shapes_run=False)
     backend: str = flag("direct", BACKEND_HELP, check=valid_backend, shapes_run=False)
@@ -266,12 +266,20 @@ def best_restart(runs: list) -> int:
     return max(range(len(runs)), key=lambda i: (runs[i]["learned_return"], -i))
 
 
-def reaches(learned_return: float, demo_return: float, fraction: float) -> bool:
-    """Whether a transfer run's learned return reaches ``fraction`` of the demonstrations' (``demo - (1 - fraction)
-    |demo|``, so that a negative demonstration return is handled the same way): the restarts' stopping rule. On the
-    10-seed U-maze run the runs that learned the task read 0.95-1.12 of the demonstrations' learned return and the
-    ones parked on a plateau 0.12-0.21, hence the default 0.5."""
-    return learned_return >= demo_return - (1.0 - fraction) * abs(demo_return)
+def transfer_progress(learned_return: float, first_return: float, demo_return: float) -> float:
+    """How far a transfer run got from its first batch's learned return towards the demonstrations',
+    ``(R - R_first) / (R_demo - R_first)``: 0 where it started, 1 at the demonstrations'. A constant added to the
+    reward (the normalised RBFs sum to 1 everywhere, so MaxEnt IRL leaves it free) moves all three returns alike
+    (same horizon) and leaves this unchanged. ``-inf`` when the demonstrations score no better than the run's first
+    batch: then the learned reward ranks them wrongly and no run counts as having learned it."""
+    span = demo_return - first_return
+    return (learned_return - first_return) / span if span > 0 else -float("inf")
+
+
+def reaches(progress: float, fraction: float) -> bool:
+    """The restarts' stopping rule on :func:`transfer_progress`. On the 10-seed U-maze run the runs that learned the
+    task closed 1.01-1.21 of the way and the ones parked on a plateau 0.09-0.18, hence the default 0.5."""
+    return progress >= fraction
 
 
 def make_ppo(cfg: Config, actor, critic):
@@ -549,8 +557,9 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
     if cfg.transfer_batches and state["phase"] != "transfer":
         reward.requires_grad_(False)
 
-        def train_transfer(agent, value, seed: int, path: Path) -> float:
-            """A fresh PPO on the frozen learned reward; its learned return (mean of the last 5 batches)."""
+        def train_transfer(agent, value, seed: int, path: Path) -> tuple[float, float]:
+            """A fresh PPO on the frozen learned reward; its learned return (mean of the last 5 batches) and that of
+            its first batch."""
             collector = collector_for(agent, reward, seed)
             update, rows, returns = make_ppo(cfg, agent, value), MetricsCSV(path, step="batch"), []
             for b, batch in enumerate(tqdm(collector, total=cfg.transfer_batches, desc=f"{prog} transfer")):
@@ -561,7 +570,7 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
                 if b + 1 == cfg.transfer_batches:
                     break
             collector.shutdown()
-            return float(np.mean(returns[-5:]))
+            return float(np.mean(returns[-5:])), returns[0]
 
         # the restarts' stopping rule reads the learned reward alone: the demonstrations' undiscounted learned
         # return, on the same frozen reward and horizon as a transfer run's
@@ -575,8 +584,9 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
             else:
                 agent, value = fresh_actor, fresh_critic
             name = "metrics.csv" if k == 0 else f"metrics_restart{k}.csv"
-            entry = {"restart": k, "learned_return": train_transfer(agent, value, cfg.seed + 2 + 1000 * k,
-                                                                    out / logs[1] / name)}
+            learned, first = train_transfer(agent, value, cfg.seed + 2 + 1000 * k, out / logs[1] / name)
+            entry = {"restart": k, "learned_return": learned, "first_learned_return": first,
+                     "progress": transfer_progress(learned, first, demo_return)}
             if cfg.transfer_restarts > 1 and cfg.eval_episodes:  # reported only: the choice reads the learned return
                 entry["success_rate"] = evaluate(cfg, agent, cfg.seed + 1)["success_rate"]
             runs.append(entry)
@@ -585,7 +595,7 @@ def main(argv=None, prog: str = "maxent-irl-pointmaze", defaults: dict | None = 
                         "critic": {n: t.clone() for n, t in value.state_dict().items()}}
             elif best_restart(runs) == 0:
                 kept = None
-            if reaches(entry["learned_return"], demo_return, cfg.transfer_stop):
+            if reaches(entry["progress"], cfg.transfer_stop):
                 break
         if kept is not None:  # a later restart won: it becomes the transfer agent (checkpointed, evaluated)
             fresh_actor.load_state_dict(kept["actor"])

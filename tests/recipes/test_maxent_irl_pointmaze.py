@@ -231,12 +231,13 @@ def test_best_restart_keeps_the_highest_learned_return():
         maxent_irl_pointmaze.best_restart([])
 
 
-def test_reaches_is_a_fraction_of_the_demonstrations_learned_return():
-    reaches = maxent_irl_pointmaze.reaches
-    assert reaches(50.0, 100.0, 0.5) and not reaches(49.9, 100.0, 0.5)
-    assert reaches(-150.0, -100.0, 0.5) and not reaches(-150.1, -100.0, 0.5)  # half as good below zero: -150
-    assert reaches(0.0, 0.0, 0.5) and not reaches(-1e-6, 0.0, 0.5)
-    assert not reaches(1e9, 100.0, float("inf")) and not reaches(1e9, 0.0, float("inf"))  # inf: never stop
+def test_transfer_progress_ignores_a_constant_in_the_reward_and_flags_a_wrong_ranking():
+    progress, reaches = maxent_irl_pointmaze.transfer_progress, maxent_irl_pointmaze.reaches
+    assert progress(550.0, 100.0, 1000.0) == pytest.approx(0.5) and progress(100.0, 100.0, 1000.0) == 0.0
+    for c in (-5.0, 3.0):  # a constant c per step over a 200-step horizon moves every return by 200 c
+        assert progress(550.0 + 200 * c, 100.0 + 200 * c, 1000.0 + 200 * c) == pytest.approx(0.5)
+    assert progress(400.0, 380.0, -320.0) == -float("inf")  # the demonstrations below a fresh policy
+    assert reaches(0.5, 0.5) and not reaches(0.49, 0.5) and not reaches(1e9, float("inf"))
 
 
 RESTART_TINY = ["--start", "3,2", "--goal", "3,3", "--max-steps", "40", "--record-episodes", "2", "--iterations",
@@ -263,7 +264,8 @@ def test_transfer_restarts_keep_the_run_of_the_highest_learned_return(tmp_path, 
     assert len(ret_one) == 6 and ret_one == learned_returns(tmp_path / "two" / "transfer" / "metrics.csv")
     ret_two = learned_returns(tmp_path / "two" / "transfer" / "metrics_restart1.csv")
     assert len(ret_two) == 6 and ret_two != ret_one  # another fresh agent
-    assert one["transfer_restarts"] == [{"restart": 0, "learned_return": pytest.approx(sum(ret_one[-5:]) / 5)}]
+    [only] = one["transfer_restarts"]
+    assert only["restart"] == 0 and only["learned_return"] == pytest.approx(sum(ret_one[-5:]) / 5)
     assert one["transfer_kept"] == 0 and two["transfer_frames"] == 2 * one["transfer_frames"] == 2 * 6 * 2 * 40
     runs = two["transfer_restarts"]
     assert [r["learned_return"] for r in runs] == pytest.approx([sum(ret_one[-5:]) / 5, sum(ret_two[-5:]) / 5])
@@ -287,23 +289,33 @@ def test_transfer_restarts_keep_the_run_of_the_highest_learned_return(tmp_path, 
 
 
 def test_transfer_restarts_stop_at_the_first_run_that_reaches_the_demonstrations(tmp_path, monkeypatch):
-    """The restarts end at the first run for which ``reaches`` holds; the demonstrations' learned return it is given
-    equals the frozen reward summed over every demonstration frame, divided by the episodes."""
+    """The restarts end at the first run for which ``reaches`` holds; the demonstrations' learned return the
+    progress reads equals the frozen reward summed over every demonstration frame, divided by the episodes."""
     from rlblocks.imitation import GOAL_ENV_KEY_MAP, load_lerobot
     from rlblocks.imitation.maxent_irl_features import LinearReward
 
-    calls = []
+    calls, seen = [], []
+    progress = maxent_irl_pointmaze.transfer_progress
 
-    def reaches(learned, demo, fraction):
-        calls.append((learned, demo, fraction))
-        return len(calls) == 2  # the second run reaches it
+    def spy(learned, first, demo):
+        calls.append((learned, first, demo))
+        return progress(learned, first, demo)
 
+    def reaches(p, fraction):
+        seen.append((p, fraction))
+        return len(seen) == 2  # the second run reaches it
+
+    monkeypatch.setattr(maxent_irl_pointmaze, "transfer_progress", spy)
     monkeypatch.setattr(maxent_irl_pointmaze, "reaches", reaches)
     out = maxent_irl_pointmaze.main([*RESTART_TINY[:-2], "--transfer-restarts", "4", "--transfer-stop", "0.7",
                                      "--out-dir", str(tmp_path / "run")])
     runs = out["transfer_restarts"]
-    assert len(calls) == len(runs) == 2 and out["transfer_frames"] == 2 * 6 * 2 * 40
-    assert [c[0] for c in calls] == [r["learned_return"] for r in runs] and {c[2] for c in calls} == {0.7}
+    assert len(calls) == len(seen) == len(runs) == 2 and out["transfer_frames"] == 2 * 6 * 2 * 40
+    assert [c[0] for c in calls] == [r["learned_return"] for r in runs] and {f for _, f in seen} == {0.7}
+    for k, r in enumerate(runs):  # the first batch's learned return, from each run's own log
+        path = tmp_path / "run" / "transfer" / ("metrics.csv" if k == 0 else f"metrics_restart{k}.csv")
+        assert r["first_learned_return"] == pytest.approx(learned_returns(path)[0]) == calls[k][1]
+        assert r["progress"] == seen[k][0]
     cfg = maxent_irl_pointmaze.parse_config(maxent_irl_pointmaze.Config, RESTART_TINY, prog="t", description="")
     reward = LinearReward(maxent_irl_pointmaze.rbf_features(cfg))
     saved = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)["modules"]["reward"]
@@ -312,8 +324,8 @@ def test_transfer_restarts_stop_at_the_first_run_that_reaches_the_demonstrations
     every = demos[:]
     with torch.no_grad():
         total = reward(every["observation"], every["action"]).sum().item()
-    assert calls[0][1] == pytest.approx(total / len(demos.meta.episodes), rel=1e-5)
-    assert out["transfer_demo_learned_return"] == calls[0][1] == calls[1][1]
+    assert calls[0][2] == pytest.approx(total / len(demos.meta.episodes), rel=1e-5)
+    assert out["transfer_demo_learned_return"] == calls[0][2] == calls[1][2]
 
 
 def test_medium_preset_puts_start_goal_and_features_where_the_env_has_them(tmp_path):
