@@ -268,7 +268,7 @@ def pointmaze_runs(seeds: list[int], folder: Path, jobs: int, extra: list[str],
 
 def pointmaze_table(runs: list[dict]) -> str:
     head = ["seed", "reward argmax to goal cell", "within 1 cell", "fresh PPO on learned reward",
-            "transfer runs: learned return / demos' (kept)", "expert",
+            "transfer runs: progress to the demos' learned return (kept)", "expert",
             "transfer / expert", "IRL policy", "gap first", "gap last (mean of 5)", "noise floor",
             "frames IRL + transfer", "wall s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -276,11 +276,11 @@ def pointmaze_table(runs: list[dict]) -> str:
         return f"{r[key]:.0%}" if key in r else "not run"
 
     def restarts(r):
-        runs, demo = r.get("transfer_restarts"), r.get("transfer_demo_learned_return")
-        if not runs or not demo:
+        runs = r.get("transfer_restarts")
+        if not runs or "progress" not in runs[0]:
             return "not run" if not runs else str(len(runs))
-        fractions = " / ".join(f"{x['learned_return'] / demo:.2f}" for x in runs)
-        return f"{fractions} (run {r['transfer_kept']})"
+        progress = " / ".join(f"{x['progress']:.2f}" for x in runs)
+        return f"{progress} (run {r['transfer_kept']})"
 
     for r in runs:
         lines.append("| " + " | ".join([
