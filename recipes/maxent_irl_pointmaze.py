@@ -65,11 +65,13 @@ MEDIUM = [[1, 1, 1, 1, 1, 1, 1, 1], [1, 0, 0, 1, 1, 0, 0, 1], [1, 0, 0, 1, 0, 0,
 MAZES = {"umaze": ("PointMaze_UMaze-v3", UMAZE), "medium": ("PointMaze_Medium-v3", MEDIUM)}
 #: The recipes this file runs: name -> the defaults it changes. Medium: a goal 7 cells and 4 turns from the start,
 #: 4 columns to its right behind a wall (a reward of the distance to the goal alone would trap a learner there);
-#: RBFs at the U-maze's spacing (0.5) over its 6 x 6 free area
+#: RBFs at the U-maze's spacing (0.5) over its 6 x 6 free area; --keep-best: there the feature gap reached its
+#: minimum mid-run and then rose while the reward grew a negative ring around the goal that a fresh learner did not
+#: cross (seeds 1, 2: transfer 0% with the last iterate; seed 2: 100% with the smallest-gap one, iteration 17)
 PRESETS = {
     "maxent-irl-pointmaze": {},
     "maxent-irl-pointmaze-medium": {"maze": "medium", "start": "1,1", "goal": "2,5", "max_steps": 200,
-                                    "rbf_grid": 13},
+                                    "rbf_grid": 13, "keep_best": True},
 }
 SUCCESS_RADIUS = 0.45  # gymnasium-robotics' PointMaze: success and the sparse reward within this of the goal
 
