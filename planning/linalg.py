@@ -41,7 +41,7 @@ def mv(M: Tensor, v: Tensor) -> Tensor:
 
 def sym(M: Tensor) -> Tensor:
     """The symmetric part ``(M + M^T) / 2`` of square matrices ``M [..., n, n]``."""
-    return 0.5 * (M + M.transpose(-1, -2))
+    return (M + M.transpose(-1, -2)).mul_(0.5)  # in place on the sum: the same numbers as 0.5 * (...), one tensor less
 
 
 def dense_solve(M: Tensor, b: Tensor) -> Tensor:

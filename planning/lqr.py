@@ -42,7 +42,6 @@ from .lqr_doubling import BACKENDS, doubling
 
 __all__ = ["lqr", "dare_residual"]
 
-_CPU_CHUNK = 512  # systems per doubling call on a CPU (see _infinite)
 
 
 def _q_terms(P, p, A, B, C, D, N, c, d, e, gamma):
@@ -282,11 +281,8 @@ def _infinite(x: dict, batch, g: Tensor, method: str, tol, max_iters, backend: s
             Ak, Gk = gm.sqrt() * Ak, gm * Gk
         Gk = sym(Gk)
         flat = (-1, *A.shape[-2:])
-        # on a CPU, chunks of 512 systems keep each step's working set (~10 KB a system) near the L2 cache
-        chunk = _CPU_CHUNK if A.device.type == "cpu" else max(1, Hk.numel())
-        parts = [doubling(*xs, tol, max_iters, backend=backend) for xs in zip(
-            *(v.reshape(flat).split(chunk) for v in (mT(Ak), Gk, Hk)), strict=True)]
-        Hk, done, iters = (torch.cat(v) for v in zip(*parts, strict=True))
+        Hk, done, iters = doubling(mT(Ak).reshape(flat), Gk.reshape(flat), Hk.reshape(flat), tol, max_iters,
+                                   backend=backend)
         P, done, iters = sym(Hk).reshape(A.shape), done.reshape(batch), iters.reshape(batch)
     elif method == "riccati":
         max_iters = 100_000 if max_iters is None else max_iters
@@ -380,12 +376,16 @@ def _unreachable(x: dict, g: Tensor, mask: Tensor, batch) -> str | None:
 
 def _spectral_radius_bound(M: Tensor) -> Tensor:
     """Per matrix of ``M [*B, n, n]``: a number < 1 when its spectral radius is < 1, else the spectral radius itself.
-    ``rho(M)^16 <= ||M^16||_inf`` certifies most stable matrices with four products; eigenvalues (~4x the time) are
-    computed only for the others."""
+    ``rho(M)^8 <= ||M^8||_inf`` certifies most stable matrices with three products, ``||M^16||_inf`` with a fourth
+    the next ones; eigenvalues (~4x the time) are computed only for the rest."""
     X = M
-    for _ in range(4):
+    for _ in range(3):
         X = X @ X
-    bound = X.abs().sum(-1).amax(-1)  # >= rho(M)^16; inf / NaN where the powers overflow: not certified
+    bound = X.abs().sum(-1).amax(-1)  # >= rho(M)^8; inf / NaN where the powers overflow: not certified
+    todo = ~(bound < 1)
+    if todo.any():  # one more squaring, for those that ||M^8|| did not certify: rho(M)^16 <= ||M^16||
+        X = X[todo] @ X[todo]
+        bound[todo] = X.abs().sum(-1).amax(-1)
     rho = torch.zeros_like(bound)
     todo = ~(bound < 1)
     if todo.any():

@@ -28,6 +28,7 @@ Neither is differentiable (the torch path factors in place): inputs that require
 from __future__ import annotations
 
 import ctypes
+import functools
 import warnings
 from pathlib import Path
 
@@ -47,9 +48,17 @@ _build_failed: list[str] = []  # the first build error, so that "auto" warns onc
 _P, _I64, _INT, _F64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int, ctypes.c_double
 
 
+_CPU_CHUNK = 512  # systems per batched torch call on a CPU: each step's working set (~10 KB a system) near L2
+
+
+@functools.cache
+def _have_compiler() -> bool:  # looked up once (shutil.which stats every PATH entry)
+    return compiler() is not None
+
+
 def native_applies(*tensors: Tensor) -> bool:
     """Whether the native kernel can take these inputs: float64 CPU tensors, on Linux with a C++ compiler."""
-    return all(t.dtype == torch.float64 and t.device.type == "cpu" for t in tensors) and compiler() is not None
+    return all(t.dtype == torch.float64 and t.device.type == "cpu" for t in tensors) and _have_compiler()
 
 
 def _native_doubling(AT: Tensor, G: Tensor, H: Tensor, tol: float, max_iters: int) -> tuple[Tensor, Tensor, Tensor]:
@@ -91,7 +100,11 @@ def doubling(AT: Tensor, G: Tensor, H: Tensor, tol: float, max_iters: int, *, ba
             _build_failed.append(str(err))
             warnings.warn(f"lqr's native doubling kernel did not build ({str(err).splitlines()[0][:200]}); using "
                           "the torch path (pass backend='torch' to skip the attempt)", RuntimeWarning, stacklevel=3)
-    return _torch_doubling(AT, G, H, tol, max_iters)
+    if AT.device.type != "cpu" or AT.shape[0] <= _CPU_CHUNK:
+        return _torch_doubling(AT, G, H, tol, max_iters)
+    parts = [_torch_doubling(*xs, tol, max_iters) for xs in zip(*(v.split(_CPU_CHUNK) for v in (AT, G, H)),
+                                                                 strict=True)]
+    return tuple(torch.cat(v) for v in zip(*parts, strict=True))
 
 
 def _torch_doubling(AT: Tensor, G: Tensor, H: Tensor, tol: float, max_iters: int) -> tuple[Tensor, Tensor, Tensor]:
