@@ -38,7 +38,7 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from .linalg import mT, mv, sym
-from .lqr_doubling import BACKENDS, doubling
+from .lqr_doubling import BACKENDS, doubling, native_gains
 
 __all__ = ["lqr", "dare_residual"]
 
@@ -307,7 +307,7 @@ def _infinite(x: dict, batch, g: Tensor, method: str, tol, max_iters, backend: s
             "float64")
         raise ValueError(f"the {method} iteration diverged (P overflowed to inf/NaN) for {_which(diverged, batch)}; "
                          f"{cause}")
-    out = _stationary(x, P, g, iters, batch)
+    out = _stationary(x, P, g, iters, batch, backend)
     _check_closed_loop(x, g, out["K"], done, method, tol, max_iters, batch)
     return out
 
@@ -429,17 +429,26 @@ def _check_closed_loop(x: dict, g: Tensor, K: Tensor, done: Tensor, method: str,
     warnings.warn("; and ".join(parts), RuntimeWarning, stacklevel=4)  # the caller of lqr
 
 
-def _stationary(x: dict, P: Tensor, g: Tensor, iters: Tensor, batch) -> TensorDict:
-    """Gains, linear and constant value terms of the stationary solution for a converged P."""
+def _stationary(x: dict, P: Tensor, g: Tensor, iters: Tensor, batch, backend: str = "torch") -> TensorDict:
+    """Gains, linear and constant value terms of the stationary solution for a converged P (the gains and residual
+    from the native kernel where the doubling's backend is native or auto, it applies, and there are no linear
+    terms)."""
     A, B, C, D, N, e = x["A"], x["B"], x["C"], x["D"], x.get("N"), x.get("offset")
     n = A.shape[-1]
     zero = torch.zeros_like(P[..., 0])
-    Qxx, Quu, Qux = _q_quadratic(P, A, B, C, D, N, g)
-    L = torch.linalg.cholesky(Quu)
-    K = torch.cholesky_solve(Qux, L)
-    residual = _relative_residual(Qxx - mT(Qux) @ K, P)  # dare_residual(P, ...), reusing Q and K
+    linear = any(key in x for key in ("c", "d", "offset"))
+    fast = None
+    if backend != "torch" and not linear and not (torch.is_grad_enabled() and P.requires_grad):
+        fast = native_gains(P, A, B, C, D, N, g)
+    if fast is not None:
+        K, residual = fast
+    else:
+        Qxx, Quu, Qux = _q_quadratic(P, A, B, C, D, N, g)
+        L = torch.linalg.cholesky(Quu)
+        K = torch.cholesky_solve(Qux, L)
+        residual = _relative_residual(Qxx - mT(Qux) @ K, P)  # dare_residual(P, ...), reusing Q and K
     p, k, per_step = zero, torch.zeros_like(K[..., 0]), torch.zeros_like(g)
-    if any(key in x for key in ("c", "d", "offset")):
+    if linear:
         # p solves p = q_x(p) + 2 Q_ux^T k(p): (I - gamma (A - B K)^T) p = c - K^T d + 2 gamma (A - BK)^T P e.
         Acl_T = mT(A - B @ K)
         rhs = zero.clone()

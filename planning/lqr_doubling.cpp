@@ -208,3 +208,103 @@ extern "C" void lqr_doubling(const double* at, const double* g, const double* h,
     }
   }
 }
+
+// The stationary gains of converged P (the same kernel file: the other half of lqr's infinite-horizon hot path).
+// p, a, b, c, d: N systems' P [n, n], A [n, n], B [n, m], C [n, n], D [m, m] (row-major float64, contiguous);
+// nt: N^T [m, n] per system, or null; gamma [N]. Per system, with M = [A | B]:
+//   Qxx = C + g A^T P A,  Quu = D + g B^T P B,  Qux = g B^T P A (+ N^T),  K = Quu^-1 Qux (Cholesky),
+//   residual = max |Qxx - Qux^T K - P| / max(1, max |P|).
+// Writes K [m, n] and the residual; ok[s] = false where Quu is not positive definite (the caller redoes those in
+// torch, which raises its own error).
+extern "C" void lqr_gains(const double* p, const double* a, const double* b, const double* c, const double* d,
+                          const double* nt, const double* gamma, double* k_out, double* residual, bool* ok,
+                          int64_t N, int64_t n, int64_t m, int threads) {
+#pragma omp parallel num_threads(threads) if (threads > 1)
+  {
+    std::vector<double> PA(n * n), PB(n * m), Quu(m * m), Qux(m * n), K(m * n);
+#pragma omp for schedule(static)
+    for (int64_t s = 0; s < N; ++s) {
+      const double *P = p + s * n * n, *A = a + s * n * n, *B = b + s * n * m, *C = c + s * n * n,
+                   *D = d + s * m * m;
+      const double g = gamma[s];
+      // PA = P A, PB = P B (k-outer, rows contiguous)
+      for (int64_t i = 0; i < n; ++i) {
+        double* pa = PA.data() + i * n;
+        double* pb = PB.data() + i * m;
+        for (int64_t j = 0; j < n; ++j) pa[j] = 0.0;
+        for (int64_t j = 0; j < m; ++j) pb[j] = 0.0;
+        for (int64_t k = 0; k < n; ++k) {
+          const double x = P[i * n + k];
+          for (int64_t j = 0; j < n; ++j) pa[j] += x * A[k * n + j];
+          for (int64_t j = 0; j < m; ++j) pb[j] += x * B[k * m + j];
+        }
+      }
+      // Quu = D + g B^T P B, Qux = g B^T P A (+ N^T)
+      for (int64_t i = 0; i < m; ++i) {
+        for (int64_t j = 0; j < m; ++j) {
+          double t = 0.0;
+          for (int64_t k = 0; k < n; ++k) t += B[k * m + i] * PB[k * m + j];
+          Quu[i * m + j] = D[i * m + j] + g * t;
+        }
+        for (int64_t j = 0; j < n; ++j) {
+          double t = 0.0;
+          for (int64_t k = 0; k < n; ++k) t += B[k * m + i] * PA[k * n + j];
+          Qux[i * n + j] = g * t + (nt != nullptr ? nt[s * m * n + i * n + j] : 0.0);
+        }
+      }
+      // Cholesky Quu = L L^T in place (lower triangle), then K = L^-T L^-1 Qux
+      bool pd = true;
+      for (int64_t j = 0; j < m && pd; ++j) {
+        double diag = Quu[j * m + j];
+        for (int64_t k = 0; k < j; ++k) diag -= Quu[j * m + k] * Quu[j * m + k];
+        if (!(diag > 0.0)) {
+          pd = false;
+          break;
+        }
+        const double l = std::sqrt(diag);
+        Quu[j * m + j] = l;
+        for (int64_t i = j + 1; i < m; ++i) {
+          double t = Quu[i * m + j];
+          for (int64_t k = 0; k < j; ++k) t -= Quu[i * m + k] * Quu[j * m + k];
+          Quu[i * m + j] = t / l;
+        }
+      }
+      ok[s] = pd;
+      if (!pd) continue;
+      for (int64_t i = 0; i < m * n; ++i) K[i] = Qux[i];
+      for (int64_t i = 0; i < m; ++i) {  // forward: L Y = Qux
+        for (int64_t k = 0; k < i; ++k) {
+          const double f = Quu[i * m + k];
+          for (int64_t j = 0; j < n; ++j) K[i * n + j] -= f * K[k * n + j];
+        }
+        const double inv = 1.0 / Quu[i * m + i];
+        for (int64_t j = 0; j < n; ++j) K[i * n + j] *= inv;
+      }
+      for (int64_t i = m - 1; i >= 0; --i) {  // backward: L^T K = Y
+        for (int64_t k = i + 1; k < m; ++k) {
+          const double f = Quu[k * m + i];
+          for (int64_t j = 0; j < n; ++j) K[i * n + j] -= f * K[k * n + j];
+        }
+        const double inv = 1.0 / Quu[i * m + i];
+        for (int64_t j = 0; j < n; ++j) K[i * n + j] *= inv;
+      }
+      // residual: Qxx - Qux^T K - P, Qxx = C + g A^T P A
+      double worst = 0.0, pmax = 1.0;
+      for (int64_t i = 0; i < n; ++i) {
+        for (int64_t j = 0; j < n; ++j) {
+          double apa = 0.0;
+          for (int64_t k = 0; k < n; ++k) apa += A[k * n + i] * PA[k * n + j];
+          double qk = 0.0;
+          for (int64_t k = 0; k < m; ++k) qk += Qux[k * n + i] * K[k * n + j];
+          const double r = std::fabs(C[i * n + j] + g * apa - qk - P[i * n + j]);
+          if (!(r <= worst)) worst = r;  // NaN wins
+          const double v = std::fabs(P[i * n + j]);
+          if (v > pmax) pmax = v;
+        }
+      }
+      residual[s] = worst / pmax;
+      double* ko = k_out + s * m * n;
+      for (int64_t i = 0; i < m * n; ++i) ko[i] = K[i];
+    }
+  }
+}

@@ -37,7 +37,7 @@ from torch import Tensor
 
 from .._native import SharedLibrary, compiler
 
-__all__ = ["BACKENDS", "doubling", "native_applies"]
+__all__ = ["BACKENDS", "doubling", "native_applies", "native_gains"]
 
 BACKENDS = ("auto", "torch", "native")
 # No -ffast-math: the stopping rules compare against inf / NaN (overflowed systems)
@@ -73,6 +73,33 @@ def _native_doubling(AT: Tensor, G: Tensor, H: Tensor, tol: float, max_iters: in
         fn(AT.data_ptr(), G.data_ptr(), H.data_ptr(), out.data_ptr(), done.data_ptr(), iters.data_ptr(), N, n,
            float(tol), int(max_iters), torch.get_num_threads())
     return out, done, iters
+
+
+def native_gains(P: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Tensor, N: Tensor | None, gamma: Tensor
+                 ) -> tuple[Tensor, Tensor] | None:
+    """``(K, residual)`` of the stationary solution from the kernel's ``lqr_gains``, for ``[*B, ...]`` float64 CPU
+    inputs (batch dims broadcast): ``K = Quu^-1 Qux`` and the relative DARE residual, as ``lqr``'s torch code computes
+    them (to rounding). None where the kernel does not apply or some ``Quu`` is not positive definite (the torch path
+    then raises its error). No autograd."""
+    tensors = [P, A, B, C, D, gamma] + ([] if N is None else [N])
+    if not native_applies(*tensors) or _build_failed:
+        return None
+    n, m = B.shape[-2:]
+    batch = P.shape[:-2]
+    flat = [t.expand(*batch, *t.shape[-2:]).reshape(-1, *t.shape[-2:]).contiguous() for t in (P, A, B, C, D)]
+    nt = None if N is None else N.expand(*batch, n, m).mT.reshape(-1, m, n).contiguous()
+    g = gamma.expand(batch).reshape(-1).contiguous()
+    count = g.shape[0]
+    K, residual = torch.empty(count, m, n, dtype=P.dtype), torch.empty(count, dtype=P.dtype)
+    ok = torch.zeros(count, dtype=torch.bool)
+    fn = _kernel().lqr_gains
+    fn.restype = None
+    fn.argtypes = [_P] * 10 + [_I64, _I64, _I64, _INT]
+    fn(*(t.data_ptr() for t in flat), None if nt is None else nt.data_ptr(), g.data_ptr(), K.data_ptr(),
+       residual.data_ptr(), ok.data_ptr(), count, n, m, torch.get_num_threads())
+    if not bool(ok.all()):
+        return None
+    return K.reshape(*batch, m, n), residual.reshape(batch)
 
 
 def doubling(AT: Tensor, G: Tensor, H: Tensor, tol: float, max_iters: int, *, backend: str = "auto"

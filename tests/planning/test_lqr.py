@@ -132,7 +132,11 @@ def test_noise_constant_and_discounted_stationary_terms():
     inf = lqr(A, B, C, D, noise_cov=S, c=c, gamma=0.9)
     fin = lqr(A, B, C, D, noise_cov=S, c=c, gamma=0.9, horizon=300, C_final=torch.zeros(3, 3, **F64),
               c_final=torch.zeros(3, **F64))
-    torch.testing.assert_close(inf["K"], lqr(A, B, C, D, gamma=0.9)["K"], atol=0, rtol=0)  # gains ignore noise
+    # gains ignore the noise and the linear terms (to rounding: with c the gains come from torch, without it from the
+    # native kernel; backend="torch" makes both torch's, bit for bit)
+    torch.testing.assert_close(inf["K"], lqr(A, B, C, D, gamma=0.9)["K"], atol=1e-13, rtol=0)
+    torch.testing.assert_close(lqr(A, B, C, D, noise_cov=S, c=c, gamma=0.9, backend="torch")["K"],
+                               lqr(A, B, C, D, gamma=0.9, backend="torch")["K"], atol=0, rtol=0)
     for key in ("K", "k", "P", "p", "s", "noise_cost"):
         torch.testing.assert_close(inf[key], fin[key][:, 0], atol=1e-9, rtol=1e-9)
     trace = (inf["P"] * S).sum((-1, -2))

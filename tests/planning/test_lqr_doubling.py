@@ -153,3 +153,27 @@ def test_shared_library_builds_once_into_its_cache(tmp_path, monkeypatch):
     assert built[0].stat().st_mtime_ns == stamp  # loaded from the cache, not rebuilt
     src.write_text('extern "C" int twice(int x) { return x + x; }\n')  # another source: another library
     assert SharedLibrary("twice", src, ["-O1"], what="t", fallback="f").build() != built[0]
+
+
+def test_native_gains_equal_the_torch_formula_and_decline_an_indefinite_quu():
+    from rlblocks.planning.lqr_doubling import native_gains
+
+    A, B, C, D = _systems(6, 5, 3, seed=8)
+    P = lqr(A, B, C, D, backend="torch")["P"]
+    N = 0.05 * torch.randn(6, 5, 3, generator=torch.Generator().manual_seed(9), **F64)
+    g = torch.linspace(0.8, 1.0, 6, **F64)
+    for cross in (None, N):
+        K, res = native_gains(P, A, B, C, D, cross, g)
+        Quu = D + g[:, None, None] * B.mT @ P @ B
+        Qux = g[:, None, None] * B.mT @ P @ A + (0 if cross is None else cross.mT)
+        Qxx = C + g[:, None, None] * A.mT @ P @ A
+        ref = torch.linalg.solve(Quu, Qux)
+        torch.testing.assert_close(K, ref, atol=1e-12, rtol=0)
+        ric = Qxx - Qux.mT @ ref
+        expected = (ric - P).abs().amax((-1, -2)) / P.abs().amax((-1, -2)).clamp_min(1.0)
+        torch.testing.assert_close(res, expected, atol=1e-13, rtol=0)
+    # a batch broadcast from one shared A and B
+    K1, _ = native_gains(P[:2], A[0], B[0], C[:2], D[:2], None, torch.ones(2, **F64))
+    torch.testing.assert_close(K1, torch.linalg.solve(D[:2] + B[0].mT @ P[:2] @ B[0], B[0].mT @ P[:2] @ A[0]),
+                               atol=1e-12, rtol=0)
+    assert native_gains(P, A, B, C, -10 * D, None, g) is None  # Quu not positive definite: torch's error instead
