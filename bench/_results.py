@@ -61,3 +61,17 @@ def run_child(script: str, spec: dict) -> dict:
     if proc.returncode or not lines:
         raise RuntimeError(f"run {spec} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     return json.loads(lines[-1][len("RESULT "):])
+
+
+def seeds_of(text: str, flag: str = "--seeds") -> list[int]:
+    """``"0-9"`` or ``"0,3,5"`` -> the seeds; exits naming ``flag`` and the form it takes on anything else."""
+    out = []
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.partition("-")
+            out += list(range(int(lo), int(hi or lo) + 1))
+    except ValueError:
+        out = []
+    if not out or min(out) < 0:
+        raise SystemExit(f"{flag} takes seeds like 0-9 or 0,3,5; got {text!r}")
+    return out

@@ -351,16 +351,6 @@ def run_seed(seed: int, args, py: Path) -> dict:
     return row
 
 
-def seeds_of(text: str) -> list[int]:
-    out = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        out += list(range(int(lo), int(hi or lo) + 1))
-    if not out or min(out) < 0:
-        raise SystemExit(f"--seeds takes seeds like 0-2 or 0,3,5; got {text!r}")
-    return out
-
-
 def table(rows: list[dict]) -> str:
     head = ["seed", "expert", "AIRL gen", "GAIL gen", "AIRL reward transfer", "(peer env: AIRL / GAIL / transfer)",
             "frames AIRL / GAIL / transfer", "physics diff", "wall s (AIRL / GAIL / transfer / all)"]
@@ -449,7 +439,9 @@ def main(argv=None):
     versions = peer_versions(py)
     print(f"peer venv {args.venv}: {versions}", flush=True)
     load, start, rows = os.getloadavg()[0], time.perf_counter(), []
-    for seed in seeds_of(args.seeds):
+    from _results import seeds_of
+
+    for seed in seeds_of(args.seeds, "--seeds"):
         rows.append({**run_seed(seed, args, py), "eval_episodes": args.eval_episodes})
         print(table(rows[-1:]), flush=True)
         if args.out:  # after each seed, so a cut run keeps what finished

@@ -229,17 +229,6 @@ def setting_finite(args):
     return rows, notes
 
 
-def seeds_of(text: str) -> list[int]:
-    """``"0-9"`` or ``"0,3,5"`` -> the seeds."""
-    out = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        out += list(range(int(lo), int(hi or lo) + 1))
-    if not out or min(out) < 0:
-        raise SystemExit(f"--pointmaze takes seeds like 0-9 or 0,3,5; got {text!r}")
-    return out
-
-
 def pointmaze_runs(seeds: list[int], folder: Path, jobs: int, extra: list[str],
                    recipe: str = "maxent-irl-pointmaze") -> list[dict]:
     """Run the recipe once per seed (``jobs`` processes at a time); returns each run's summary.json."""
@@ -373,7 +362,9 @@ def main():
     if args.pointmaze is not None:
         folder = Path(args.pointmaze_dir)
         start, load = time.perf_counter(), os.getloadavg()[0]
-        runs = pointmaze_runs(seeds_of(args.pointmaze), folder, max(1, args.jobs), args.recipe_flags,
+        from _results import seeds_of
+
+        runs = pointmaze_runs(seeds_of(args.pointmaze, "--pointmaze"), folder, max(1, args.jobs), args.recipe_flags,
                               args.pointmaze_recipe)
         png = pointmaze_plot(runs, folder, folder / "maxent_irl_pointmaze_seeds.png",
                              "Medium" if args.pointmaze_recipe.endswith("medium") else "U-maze")
