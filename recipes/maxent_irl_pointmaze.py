@@ -67,13 +67,12 @@ MAZES = {"umaze": ("PointMaze_UMaze-v3", UMAZE), "medium": ("PointMaze_Medium-v3
 #: 4 columns to its right behind a wall (a reward of the distance to the goal alone would trap a learner there);
 #: RBFs at the U-maze's spacing (0.5) over its 6 x 6 free area; --keep-best: there the feature gap reached its
 #: minimum mid-run and then rose while the reward grew a negative ring around the goal that a fresh learner did not
-#: cross (seeds 1, 2: transfer 0% with the last iterate; seed 2: 100% with the smallest-gap one, iteration 17);
-#: --reward-l2 0.2: with keep-best alone seeds 7 and 8 still failed (a reward peaked by the start; 35%), with the
-#: weight decay both transferred at 100% (0.05: seed 8 at 100%, seed 7 parked on 5 runs of 5 tried)
+#: cross (seeds 1, 2: transfer 0% with the last iterate; seed 2: 100% with the smallest-gap one, iteration 17).
+#: 10 seeds: transfer 100% on 8, mean 0.83; adding --reward-l2 0.2 gave 7 and 0.75 (bench/RESULTS.md), so not kept
 PRESETS = {
     "maxent-irl-pointmaze": {},
     "maxent-irl-pointmaze-medium": {"maze": "medium", "start": "1,1", "goal": "2,5", "max_steps": 200,
-                                    "rbf_grid": 13, "keep_best": True, "reward_l2": 0.2},
+                                    "rbf_grid": 13, "keep_best": True},
 }
 SUCCESS_RADIUS = 0.45  # gymnasium-robotics' PointMaze: success and the sparse reward within this of the goal
 

@@ -338,7 +338,7 @@ def test_medium_preset_puts_start_goal_and_features_where_the_env_has_them(tmp_p
          "1", "--transfer-restarts", "1", "--out-dir", str(out)], prog="rlblocks run maxent-irl-pointmaze-medium")
     cfg = json.loads((out / "rlblocks-run.json").read_text())["config"]
     assert cfg["maze"] == "medium" and cfg["goal"] == "2,5" and cfg["max_steps"] == 200 and cfg["rbf_grid"] == 13
-    assert cfg["keep_best"] and cfg["reward_l2"] == 0.2 and summary["best_iteration"] == 1  # the only iterate
+    assert cfg["keep_best"] and summary["best_iteration"] == 1  # one iteration: the only iterate
     demos = load_lerobot(out / "demos", key_map=KEY_MAP)[:]
     goal = maxent_irl_pointmaze.cell_center("2,5", "medium")
     start = maxent_irl_pointmaze.cell_center("1,1", "medium")
