@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from rlblocks.recipes.figures import save_figure
 from rlblocks.recipes.maxent_irl_pointmaze import SUCCESS_RADIUS, Config, maze_map
 
 PEER_PINS = ["imitation==1.0.1", "gymnasium-robotics==1.2.4", "numpy<2"]  # 1.2.4 is the last for gymnasium 0.29
@@ -394,12 +395,7 @@ def plot(rows: list[dict], path: Path) -> Path:
     ax.set_title(f"imitation's AIRL / GAIL on PointMaze U-maze, {frames} frames each (our env, our seeds)")
     ax.legend(fontsize=8, loc="upper center", ncol=len(names))
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def main(argv=None):

@@ -334,9 +334,9 @@ def pointmaze_plot(runs: list[dict], folder: Path, path: Path, maze: str = "U-ma
     cx.set_title("feature gap per seed (dotted: its noise floor)")
     fig.suptitle(f"MaxEnt IRL from scratch on PointMaze {maze}, {len(runs)} seeds")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    from rlblocks.recipes.figures import save_figure
+
+    return save_figure(fig, path, dpi=110)
 
 
 def main():

@@ -30,6 +30,7 @@ from tqdm import tqdm
 from rlblocks.recipes._config import flag, parse_config, registered_env, valid_device
 from rlblocks.recipes.checkpoint import load_checkpoint, save_checkpoint, seed_everything
 from rlblocks.recipes.demo_folders import find_dataset
+from rlblocks.recipes.figures import save_figure
 from rlblocks.recipes.metrics import MetricsCSV
 from rlblocks.recipes.run_dir import RunDir, recipe_name
 
@@ -295,12 +296,7 @@ def plot_summary(rates: dict, counts: dict, frames, curves: dict, path: Path, *,
         ax.set_title(f"demo {k}, frame 0 (goal: red)", fontsize=7)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def main(argv=None, prog: str = "bc-pixels", defaults: dict | None = None) -> dict:

@@ -33,6 +33,7 @@ from rlblocks.recipes._config import (
 )
 from rlblocks.recipes.checkpoint import load_checkpoint, save_checkpoint, seed_everything
 from rlblocks.recipes.demo_folders import ensure_dataset
+from rlblocks.recipes.figures import save_figure
 from rlblocks.recipes.metrics import RunLog
 from rlblocks.recipes.run_dir import RunDir, recipe_name
 
@@ -110,11 +111,8 @@ def plot_success(curves: dict, path: Path, *, target: float, title: str) -> Path
     ax.set_title(title)
     ax.grid(alpha=0.3, which="both")
     ax.legend()
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)
 
 
 def to_target(labels, success, episodes: int, target: float):

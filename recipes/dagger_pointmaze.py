@@ -23,7 +23,6 @@ from __future__ import annotations
 import copy
 import functools
 import math
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +41,7 @@ from rlblocks.recipes._config import (
     valid_device,
 )
 from rlblocks.recipes.checkpoint import seed_everything
+from rlblocks.recipes.figures import save_figure
 from rlblocks.recipes.metrics import MetricsCSV
 from rlblocks.recipes.run_dir import RunDir, recipe_name
 
@@ -149,20 +149,14 @@ def plot_success(curves: dict, path: Path, *, target: float, title: str) -> Path
 def save_success_figure(fig, ax, path: Path, *, title: str) -> Path:
     """Finish a success-vs-labels figure (y range, labels, grid, the legend below the axes) and write it to
     ``path`` through a temporary name (renamed into place)."""
-    import matplotlib.pyplot as plt
 
     ax.set_ylim(-0.03, 1.03)
     ax.set_ylabel("success rate")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
     fig.tight_layout()
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path, dpi=120)
 
 
 def maze_kwargs(env_id: str, cell: str, start: str = "") -> dict:

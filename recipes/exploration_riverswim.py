@@ -21,6 +21,7 @@ from rlblocks.envs import river_swim
 from rlblocks.planning.optimism import PSRL, UCRL2, EpsilonGreedyQLearning
 from rlblocks.planning.regret import run_episodic
 from rlblocks.recipes._config import flag, parse_config, valid_device
+from rlblocks.recipes.figures import save_figure
 from rlblocks.recipes.metrics import RunLog
 from rlblocks.recipes.run_dir import RunDir, recipe_name
 
@@ -80,11 +81,8 @@ def plot_regret(curves: dict[str, torch.Tensor], path: Path, *, horizon: int, ti
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)
 
 
 def main(argv=None, prog: str = "exploration-riverswim", defaults: dict | None = None) -> dict:

@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from rlblocks.recipes._config import flag, parse_config
 from rlblocks.recipes.checkpoint import seed_everything
+from rlblocks.recipes.figures import save_figure
 from rlblocks.recipes.metrics import RunLog
 from rlblocks.recipes.run_dir import RunDir, recipe_name
 
@@ -106,10 +107,7 @@ def plot_rewards(mdp, panels: dict, path: Path, title: str) -> Path:
         ax.set_title(name)
     fig.suptitle(title)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)
 
 
 def main(argv=None, prog: str = "maxent-irl-gridworld", defaults: dict | None = None) -> dict:

@@ -53,6 +53,7 @@ from rlblocks.collectors.build import make_collector
 from rlblocks.recipes._config import BACKEND_HELP, WORKERS_HELP, check_workers, flag, parse_config, valid_backend
 from rlblocks.recipes.checkpoint import load_checkpoint, save_checkpoint, seed_everything
 from rlblocks.recipes.demo_folders import find_dataset
+from rlblocks.recipes.figures import save_figure
 from rlblocks.recipes.metrics import MetricsCSV
 from rlblocks.recipes.run_dir import RunDir, default_out_dir, recipe_name
 
@@ -424,10 +425,7 @@ def plot(reward, cfg: Config, metrics, summary: dict, path: Path, title: str) ->
     cx.set_title(f"success ({cfg.eval_episodes} deterministic episodes)")
     fig.suptitle(title)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def write_json(path: Path, data: dict) -> None:

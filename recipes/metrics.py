@@ -8,7 +8,10 @@ import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from rlblocks.recipes.figures import save_figure
+
 __all__ = ["MetricsCSV", "LOGGERS", "make_logger", "RunLog", "plot_learning_curve"]
+
 
 class MetricsCSV:
     """One CSV file of a run's metrics with a header: ``step`` (default ``frames``) then each metric, a row per
@@ -114,8 +117,5 @@ def plot_learning_curve(
     if len(curves) > 1:
         ax.legend()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)

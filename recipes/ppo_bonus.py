@@ -22,6 +22,7 @@ import torch
 from rlblocks.collectors.build import make_collector
 from rlblocks.recipes._config import BACKEND_HELP, WORKERS_HELP, check_workers, flag, parse_config, valid_backend
 from rlblocks.recipes.checkpoint import load_checkpoint, save_checkpoint, seed_everything
+from rlblocks.recipes.figures import save_figure
 from rlblocks.recipes.metrics import RunLog
 from rlblocks.recipes.run_dir import RunDir, recipe_name
 
@@ -154,10 +155,7 @@ def plot(results: dict, path: Path, title: str) -> Path:
         ax.legend()
     fig.suptitle(title)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)
 
 
 def main(argv=None, prog: str = "ppo-bonus", defaults: dict | None = None) -> dict:
