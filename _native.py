@@ -135,12 +135,15 @@ class SharedLibrary:
     """A plain C++ kernel (``extern "C"`` functions over raw arrays, no torch headers), compiled at the first call
     and then held: ``lib()`` is the ``ctypes.CDLL``. The build goes to a temporary name in the cache folder and is
     renamed into place, so concurrent processes and an interrupted build never leave a half-written library; a later
-    process loads the cached one. ``what`` and ``fallback`` name the feature and its alternative in the error raised
-    when no compiler is found or the build fails."""
+    process loads the cached one. ``signatures`` declare the C functions' ctypes argument and return types, once.
+    ``what`` and ``fallback`` name the feature and its alternative in the error raised when no compiler is found or
+    the build fails."""
 
-    def __init__(self, name: str, source: str | Path, flags: list[str], *, what: str, fallback: str) -> None:
+    def __init__(self, name: str, source: str | Path, flags: list[str], *, what: str, fallback: str,
+                 signatures: dict[str, tuple[list, object]] | None = None) -> None:
         self.name, self.source, self.flags = name, Path(source), list(flags)
         self.what, self.fallback = what, fallback
+        self.signatures = dict(signatures or {})  # function name -> (ctypes argtypes, restype), set once at load
         self.lib = None
 
     @staticmethod
@@ -151,7 +154,11 @@ class SharedLibrary:
 
     def __call__(self) -> ctypes.CDLL:
         if self.lib is None:
-            self.lib = ctypes.CDLL(str(self.build()))
+            lib = ctypes.CDLL(str(self.build()))
+            for fname, (argtypes, restype) in self.signatures.items():
+                fn = getattr(lib, fname)
+                fn.argtypes, fn.restype = argtypes, restype
+            self.lib = lib
         return self.lib
 
     def build(self) -> Path:

@@ -40,14 +40,14 @@ from .._native import SharedLibrary, compiler
 __all__ = ["BACKENDS", "doubling", "native_applies", "native_gains"]
 
 BACKENDS = ("auto", "torch", "native")
+_P, _I64, _INT, _F64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int, ctypes.c_double
 # No -ffast-math: the stopping rules compare against inf / NaN (overflowed systems)
 _kernel = SharedLibrary("rlblocks_lqr_doubling", Path(__file__).with_name("lqr_doubling.cpp"),
                         ["-O3", "-march=native", "-fno-math-errno", "-fopenmp"], what="lqr's native doubling kernel",
-                        fallback="pass backend='torch' to lqr")
+                        fallback="pass backend='torch' to lqr",
+                        signatures={"lqr_doubling": ([_P] * 6 + [_I64, _I64, _F64, _I64, _INT], None),
+                                    "lqr_gains": ([_P] * 10 + [_I64, _I64, _I64, _INT], None)})
 _build_failed: list[str] = []  # the first build error, so that "auto" warns once and stops trying
-_P, _I64, _INT, _F64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int, ctypes.c_double
-
-
 _CPU_CHUNK = 512  # systems per batched torch call on a CPU: each step's working set (~10 KB a system) near L2
 
 
@@ -62,16 +62,13 @@ def native_applies(*tensors: Tensor) -> bool:
 
 
 def _native_doubling(AT: Tensor, G: Tensor, H: Tensor, tol: float, max_iters: int) -> tuple[Tensor, Tensor, Tensor]:
-    fn = _kernel().lqr_doubling
-    fn.restype = None
-    fn.argtypes = [_P, _P, _P, _P, _P, _P, _I64, _I64, _F64, _I64, _INT]
     AT, G, H = (t.contiguous() for t in (AT, G, H))
     N, n = H.shape[:2]
     out, done = torch.empty_like(H), torch.zeros(N, dtype=torch.bool)
     iters = torch.zeros(N, dtype=torch.int64)
     if N:
-        fn(AT.data_ptr(), G.data_ptr(), H.data_ptr(), out.data_ptr(), done.data_ptr(), iters.data_ptr(), N, n,
-           float(tol), int(max_iters), torch.get_num_threads())
+        _kernel().lqr_doubling(AT.data_ptr(), G.data_ptr(), H.data_ptr(), out.data_ptr(), done.data_ptr(),
+                               iters.data_ptr(), N, n, float(tol), int(max_iters), torch.get_num_threads())
     return out, done, iters
 
 
@@ -92,11 +89,8 @@ def native_gains(P: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Tensor, N: Tenso
     count = g.shape[0]
     K, residual = torch.empty(count, m, n, dtype=P.dtype), torch.empty(count, dtype=P.dtype)
     ok = torch.zeros(count, dtype=torch.bool)
-    fn = _kernel().lqr_gains
-    fn.restype = None
-    fn.argtypes = [_P] * 10 + [_I64, _I64, _I64, _INT]
-    fn(*(t.data_ptr() for t in flat), None if nt is None else nt.data_ptr(), g.data_ptr(), K.data_ptr(),
-       residual.data_ptr(), ok.data_ptr(), count, n, m, torch.get_num_threads())
+    _kernel().lqr_gains(*(t.data_ptr() for t in flat), None if nt is None else nt.data_ptr(), g.data_ptr(),
+                        K.data_ptr(), residual.data_ptr(), ok.data_ptr(), count, n, m, torch.get_num_threads())
     if not bool(ok.all()):
         return None
     return K.reshape(*batch, m, n), residual.reshape(batch)
