@@ -47,11 +47,15 @@ class VectorGymEnv(EnvBase):
     Keyword Args:
         clip_actions: clip continuous actions to the space's bounds before stepping (default True), as
             stable-baselines3 does for its Gaussian policies; the action in the data is left as sampled.
+        direct: step ``Hopper-v5`` through MuJoCo directly (:class:`rlblocks.envs.mujoco_direct.HopperDirect`: the
+            same data bit for bit, ~30% less CPU a step); default None: wherever it applies (Hopper-v5 at its
+            default arguments); False: Gymnasium's own ``env.step``.
         device: the device of the returned tensors.
         **make_kwargs: passed to ``gymnasium.make`` for every copy.
     """
 
-    def __init__(self, env_id: str, num_envs: int = 1, *, clip_actions: bool = True, device="cpu", **make_kwargs):
+    def __init__(self, env_id: str, num_envs: int = 1, *, clip_actions: bool = True, direct: bool | None = None,
+                 device="cpu", **make_kwargs):
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer; got {num_envs}")
         import gymnasium as gym
@@ -87,6 +91,13 @@ class VectorGymEnv(EnvBase):
         self._obs = np.zeros((n, *obs_space.shape), dtype=np.float32)  # the latest observation of every copy
         self._reward = np.zeros(n, dtype=np.float32)
         self._terminated, self._truncated = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+        from rlblocks.envs.mujoco_direct import HopperDirect
+
+        if direct and not HopperDirect.applies(env_id, make_kwargs):
+            raise ValueError(f"direct=True steps {HopperDirect.ids} at their default arguments through MuJoCo; got "
+                             f"{env_id!r} with {sorted(make_kwargs)}: pass direct=None or False")
+        use = HopperDirect.applies(env_id, make_kwargs) if direct is None else direct
+        self._direct = HopperDirect(self._envs) if use else None
 
     def _out(self, **entries) -> TensorDict:
         n = self.batch_size[0]
@@ -110,6 +121,8 @@ class VectorGymEnv(EnvBase):
         for i in which:
             self._obs[i] = self._envs[i].reset()[0]
             self._return[i] = 0.0
+        if self._direct is not None:
+            self._direct.restart(list(which))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         terminated, truncated = self._step_arrays(tensordict.get("action").detach().cpu().numpy())
@@ -121,6 +134,10 @@ class VectorGymEnv(EnvBase):
         if self._low is not None:
             action = np.clip(action, self._low, self._high)
         obs, reward, terminated, truncated = self._obs, self._reward, self._terminated, self._truncated
+        if self._direct is not None:
+            self._direct.step(action, obs, reward, terminated, truncated)
+            self._return += reward
+            return terminated, truncated
         for i, env in enumerate(self._envs):
             obs[i], reward[i], terminated[i], truncated[i], _ = env.step(action[i])
         self._return += reward
@@ -130,6 +147,8 @@ class VectorGymEnv(EnvBase):
         for i, env in enumerate(self._envs):  # copy i gets seed + i (Gymnasium's vector convention)
             self._obs[i] = env.reset(seed=None if seed is None else seed + i)[0]
         self._return[:] = 0.0
+        if self._direct is not None:
+            self._direct.restart(slice(None))
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         for env in self._envs:

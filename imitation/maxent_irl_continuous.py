@@ -30,7 +30,12 @@ learning keeps its background samples), weighted by their own samplers' ``exp(R_
 The alternation is a two-player game (reward ascends the likelihood, policy ascends the reward) whose last iterate
 need not settle. ``keep_best=policy`` returns the iterate (policy and reward together) with the smallest feature
 gap ``||mu_E - mu_pi||``, a criterion computed from demonstrations and samples alone (the true reward is never
-read), as in apprenticeship learning's selection among iterates (Abbeel & Ng 2004, section 3); ``average_last=k``
+read), as in apprenticeship learning's selection among iterates (Abbeel & Ng 2004, section 3), among the iterates
+whose reward scores the demonstrations above the first batch (the untrained policy's episodes), ``demo_margin =
+mean R_theta(demos) - mean R_theta(first batch) > 0``: a reward that ranks the expert below an untrained policy has
+not explained the demonstrations, whatever the gap of the policy it trained (on PointMaze Medium the smallest gap
+fell on such an iterate after the reward had turned against the goal; no iterate passing: the smallest gap of
+all, with a warning); ``average_last=k``
 returns the mean of the last ``k`` reward iterates instead (the game's average strategy).
 
 The pure math (episode sums, feature maps, the loss) lives in :mod:`rlblocks.imitation.maxent_irl_features`.
@@ -39,6 +44,7 @@ The pure math (episode sums, feature maps, the loss) lives in :mod:`rlblocks.imi
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Callable, Mapping
 
 import torch
@@ -167,7 +173,8 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
             parameters as one vector, ``theta <- Proj_B(theta + lr (g - weight_decay theta))``, ``B = max_norm``.
         max_norm: the radius of the ball of the ``"gradient"`` rule (default None: no projection).
         keep_best: the policy module: at the end, it and ``reward_model`` are restored to the iterate with the
-            smallest ``feature_gap`` (flagged ``is_best`` in the metrics; the policy as it collected that batch).
+            smallest ``feature_gap`` among those with ``demo_margin > 0`` (flagged ``is_best`` in the metrics; the
+            policy as it collected that batch).
         features: ``phi(observation, action)`` for the reported gap (default ``reward_model.features``).
         importance_weights: weight the policy's episodes by ``exp(R_theta - log q)``, ``log q`` the sum of
             ``log_prob_key`` (guided cost learning); default False (uniform: the gradient is ``mu_E - mu_pi``).
@@ -186,7 +193,9 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
         TensorDict ``[iterations]``: ``feature_gap`` (``||mu_E - mu_pi||_2`` before the reward step),
         ``feature_gap_inf`` (L-inf), ``reward_norm`` (L2 of the reward's parameters after it), ``irl_loss``,
         ``policy_learned_return`` / ``expert_learned_return`` (mean discounted ``R_theta``), and when available
-        ``true_return`` (mean undiscounted return of the env's reward), ``success_rate`` and the policy update's
+        ``demo_margin`` (the demonstrations' mean ``R_theta`` less the first batch's, under the reward that
+        trained the iteration's policy), ``true_return`` (mean undiscounted return of the env's reward),
+        ``success_rate`` and the policy update's
         scalars (prefixed ``policy/``). With features: ``feature_gap_noise``, the gap a policy equal to the expert
         would show with as many episodes (:func:`~rlblocks.imitation.maxent_irl_features.feature_gap_noise_floor`).
     """
@@ -210,7 +219,8 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
     params = [p for p in reward_model.parameters() if p.requires_grad]
     if reward_optimizer is None and reward_rule == "adam":
         reward_optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
-    best = (float("inf"), -1, None, None)  # (gap, iteration, policy state, reward state)
+    best = fallback = (float("inf"), -1, None, None)  # (gap, iteration, policy state, reward state)
+    first_rows = None  # the untrained policy's episodes: the first batch
     expert_rows, expert_done = as_episode_rows(demonstrations, done_key=done_key)
     expert_rows = expert_rows.select(*(k for k in (observation_key, action_key) if k in expert_rows.keys(True)))
     expert_rows.set(done_key, expert_done)
@@ -229,6 +239,9 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
                 raise RuntimeError(f"the collector stopped after {i} iterations: give it total_frames >= "
                                    f"iterations * policy_steps * frames_per_batch (or -1)") from None
             rows, done = as_episode_rows(batch, done_key=done_key)
+            if first_rows is None:
+                first_rows = rows.select(*(k for k in (observation_key, action_key) if k in rows.keys(True)))
+                first_rows.set(done_key, done)
             stats = {}
             if true_reward_key is not None and true_reward_key in rows.keys(True):
                 stats["true_return"] = _episode_stat(rows, done, true_reward_key, "sum")
@@ -244,6 +257,8 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
         recent = [*recent, policy_rows][-replay:]
         r_e = discounted_returns(expert_rows, reward_model, gamma=gamma, **keys)
         r_pi = torch.cat([discounted_returns(b, reward_model, gamma=gamma, **keys) for b in recent])
+        with torch.no_grad():
+            margin = float(r_e.mean() - discounted_returns(first_rows, reward_model, gamma=gamma, **keys).mean())
         log_q = None
         if importance_weights:
             log_q = torch.cat([discounted_episode_sums(b.get(log_prob_key).reshape(*b.batch_size, -1).sum(-1,
@@ -257,13 +272,15 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
         else:
             _gradient_step(params, loss, lr=lr, weight_decay=weight_decay, max_norm=max_norm)
         m = {"irl_loss": float(loss.detach()), "policy_learned_return": float(r_pi.detach().mean()),
-             "expert_learned_return": float(r_e.detach().mean()), **stats, **policy_metrics}
+             "expert_learned_return": float(r_e.detach().mean()), "demo_margin": margin, **stats, **policy_metrics}
         if mu_e is not None:
             with torch.no_grad():
                 gap = mu_e - feature_expectations(policy_rows, features, gamma=gamma, **keys)
             m.update(feature_gap=float(gap.norm()), feature_gap_inf=float(gap.abs().max()),
                      feature_gap_noise=feature_gap_noise_floor(expert_sums, episode_index(done)[2]))
-            if keep_best is not None and m["feature_gap"] < best[0]:
+            if keep_best is not None and m["feature_gap"] < fallback[0]:
+                fallback = (m["feature_gap"], i, policy_state, reward_state)
+            if keep_best is not None and margin > 0 and m["feature_gap"] < best[0]:
                 best = (m["feature_gap"], i, policy_state, reward_state)
         m["reward_norm"] = float(torch.sqrt(sum((p.detach() ** 2).sum() for p in params)))
         if average_last:
@@ -276,6 +293,10 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
             for j, p in enumerate(params):
                 p.copy_(torch.stack([it[j] for it in iterates]).mean(0))
     if keep_best is not None:
+        if best[2] is None:
+            warnings.warn("keep_best: no iterate's reward scores the demonstrations above the first batch "
+                          "(demo_margin <= 0 throughout): keeping the smallest feature gap of all", stacklevel=2)
+            best = fallback
         keep_best.load_state_dict(best[2])
         reward_model.load_state_dict(best[3])
         collector.update_policy_weights_()

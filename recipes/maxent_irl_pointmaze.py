@@ -97,7 +97,8 @@ class Config:
     replay: int = flag(1, "policy batches (the last ones) each reward step reads", range="[1, inf)")
     importance_weights: bool = flag(False, "weight those episodes by exp(R - log q) (guided cost learning)")
     average_last: int = flag(0, "return the mean of the last N reward iterates (0: the last one)", range="[0, inf)")
-    keep_best: bool = flag(False, "return the iterate with the smallest feature gap (not with --average-last)")
+    keep_best: bool = flag(False, "return the iterate with the smallest feature gap among those whose reward scores "
+                           "the demos above the first (untrained) batch (not with --average-last)")
     bc_steps: int = flag(0, "BC warm start of the actor on the demos (0: none, learn from scratch)", range="[0, inf)")
     bc_lr: float = flag(3e-3, "Adam learning rate of the BC warm start", range="(0, inf)")
     rbf_grid: int = flag(7, "RBF centres per axis over the maze's free area", range="[1, inf)")

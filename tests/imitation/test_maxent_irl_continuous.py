@@ -255,10 +255,20 @@ def test_gradient_rule_steps_by_lr_times_the_gap_and_stays_in_the_ball():
         _short_run(iterations=1, reward_rule="sgd")
 
 
+def test_demo_margin_after_one_gradient_step_is_lr_times_the_squared_gap():
+    # theta_0 = 0 scores everything 0; theta_1 = lr (mu_E - mu_first), and the first batch is the one mu_first came
+    # from, so the margin mean R(demos) - mean R(first batch) = theta_1 . (mu_E - mu_first) = lr ||gap_0||^2
+    m, *_ = _short_run(iterations=2, lr=0.2, reward_rule="gradient")
+    assert m["demo_margin"][0] == 0.0
+    torch.testing.assert_close(m["demo_margin"][1], 0.2 * m["feature_gap"][0] ** 2)
+
+
 def test_keep_best_restores_the_policy_and_reward_of_the_min_gap_iterate():
     m, actor, reward, states = _short_run(best=True, iterations=5, lr=0.2, reward_rule="gradient")
     gap, flag = m["feature_gap"], m["is_best"]
-    best = int(gap.argmin())
+    admissible = m["demo_margin"] > 0  # rewards that score the demos above the untrained policy's first batch
+    assert not admissible[0] and admissible[1:].any()
+    best = int(torch.where(admissible, gap, torch.inf).argmin())
     assert flag.sum() == 1 and int(flag.argmax()) == best
     # iteration i's batch was collected by the policy left by iteration i - 1, scored by the reward before step i
     policy_state, theta = states[best]
@@ -266,6 +276,16 @@ def test_keep_best_restores_the_policy_and_reward_of_the_min_gap_iterate():
         torch.testing.assert_close(v, policy_state[k])
     torch.testing.assert_close(reward.theta.detach(), theta)
     assert not torch.equal(reward.theta.detach(), states[-1][1])  # not left at the last iterate
+
+
+def test_keep_best_skips_rewards_that_rank_the_demos_below_the_first_batch():
+    # iteration 0's reward (theta = 0) ranks nothing: as the only iterate it is kept, with a warning; of two, the
+    # second is kept (its margin is lr ||gap_0||^2 > 0)
+    with pytest.warns(UserWarning, match="demo_margin <= 0"):
+        m, *_ = _short_run(best=True, iterations=1, lr=0.2, reward_rule="gradient")
+    assert m["is_best"].tolist() == [1.0]
+    m, *_ = _short_run(best=True, iterations=2, lr=50.0, reward_rule="gradient")
+    assert m["demo_margin"][1] > 0 and m["is_best"].tolist() == [0.0, 1.0]
 
 
 def test_rbf_features_of_the_displacement_and_concatenated_maps():

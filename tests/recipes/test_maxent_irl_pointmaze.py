@@ -333,12 +333,13 @@ def test_medium_preset_puts_start_goal_and_features_where_the_env_has_them(tmp_p
     gives (the env's own placement, read back from the recorded demos), and the RBF grid over its 6 x 6 free area."""
     out = tmp_path / "medium"
     summary = maxent_irl_pointmaze.main(
-        ["--record-episodes", "2", "--iterations", "1", "--policy-steps", "1", "--episodes-per-batch", "2",
+        ["--record-episodes", "2", "--iterations", "2", "--policy-steps", "1", "--episodes-per-batch", "2",
          "--epochs", "1", "--minibatch-size", "100", "--hidden", "16", "--eval-episodes", "1", "--transfer-batches",
          "1", "--transfer-restarts", "1", "--out-dir", str(out)], prog="rlblocks run maxent-irl-pointmaze-medium")
     cfg = json.loads((out / "rlblocks-run.json").read_text())["config"]
     assert cfg["maze"] == "medium" and cfg["goal"] == "2,5" and cfg["max_steps"] == 200 and cfg["rbf_grid"] == 13
-    assert cfg["keep_best"] and summary["best_iteration"] == 1  # one iteration: the only iterate
+    # of two iterates, the first (theta = 0) scores the demos no higher than the untrained policy: the second is kept
+    assert cfg["keep_best"] and summary["best_iteration"] == 2
     demos = load_lerobot(out / "demos", key_map=KEY_MAP)[:]
     goal = maxent_irl_pointmaze.cell_center("2,5", "medium")
     start = maxent_irl_pointmaze.cell_center("1,1", "medium")
