@@ -86,7 +86,8 @@ PEERS = {"ppo": "stable-baselines3 PPO", "torchrl-ppo": "stable-baselines3 PPO",
 EVAL_EPISODES = 10
 
 
-def run_ours(task: dict, algo: str, seed: int, frames: int, envs: int, eval_episodes: int, extra=()) -> dict:
+def run_ours(task: dict, algo: str, seed: int, frames: int, envs: int, eval_episodes: int, extra=(),
+             device: str = "cpu") -> dict:
     from rlblocks.recipes import ppo, trpo
 
     main = (trpo if algo in trpo.LOSSES else ppo).main
@@ -95,7 +96,7 @@ def run_ours(task: dict, algo: str, seed: int, frames: int, envs: int, eval_epis
             "--num-envs", envs, "--gamma", task["gamma"], "--lr", task["lr"]["trpo" if algo == "trpo" else "ppo"],
             "--gae-lambda", 0.95, "--adam-eps", 1e-5, "--critic-loss", "l2", "--normalize-advantage", "true",
             "--policy", "normal", "--hidden", 64, "--ortho-init", "true", "--seed", seed,
-            "--eval-episodes", eval_episodes, "--checkpoint-every", 10**9, "--overwrite", "true",
+            "--eval-episodes", eval_episodes, "--checkpoint-every", 10**9, "--overwrite", "true", "--device", device,
             "--out-dir", f"/tmp/rlblocks-bench/{task['env']}-{algo}{tag}-{seed}"]
     if algo == "trpo":
         args += ["--minibatch-size", 128, "--epochs", 10, "--delta", 0.01, "--cg-iters", 15, "--critic-coeff", 1.0,
@@ -107,7 +108,8 @@ def run_ours(task: dict, algo: str, seed: int, frames: int, envs: int, eval_epis
     return {"wall": out["seconds"], "cpu": out["cpu_seconds"], "return": out.get("eval_return", math.nan)}
 
 
-def run_sb3(task: dict, algo: str, seed: int, frames: int, envs: int, eval_episodes: int, extra=()) -> dict:
+def run_sb3(task: dict, algo: str, seed: int, frames: int, envs: int, eval_episodes: int, extra=(),
+            device: str = "cpu") -> dict:
     import gymnasium as gym
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
@@ -115,7 +117,7 @@ def run_sb3(task: dict, algo: str, seed: int, frames: int, envs: int, eval_episo
 
     venv = make_vec_env(task["env"], n_envs=envs, seed=seed)
     common = dict(n_steps=task["batch"] // envs, gamma=task["gamma"], gae_lambda=0.95, normalize_advantage=True,
-                  learning_rate=task["lr"][algo], seed=seed, device="cpu", verbose=0)
+                  learning_rate=task["lr"][algo], seed=seed, device=device, verbose=0)
     if algo == "ppo":
         model = PPO("MlpPolicy", venv, batch_size=64, n_epochs=10, clip_range=0.2, ent_coef=0.0, vf_coef=0.5,
                     max_grad_norm=0.5, **common)
@@ -145,7 +147,7 @@ def child(spec: dict) -> None:
     torch.set_num_threads(1)
     run = run_ours if spec["library"] == "ours" else run_sb3
     result = run(TASKS[spec["task"]], spec["algo"], spec["seed"], spec["frames"], spec["envs"], spec["eval"],
-                 spec["extra"])
+                 spec["extra"], spec.get("device", "cpu"))
     from _results import child_result
 
     child_result(result)
@@ -269,6 +271,8 @@ def main(argv=None) -> str:
                              "have every configuration of the task)")
     parser.add_argument("--labels", nargs="+", default=None, metavar="SUBSTRING",
                         help="with --report-from: only the configurations whose label contains one of these")
+    parser.add_argument("--device", default="cpu", help="torch device of both sides' networks (cpu, cuda); the envs "
+                        "step on the CPU")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
@@ -276,6 +280,9 @@ def main(argv=None) -> str:
         return ""
     if args.quick:
         args.frames, args.seeds = args.frames or 4096, args.seeds[:1]
+    from _results import parse_device
+
+    device = parse_device(parser, args.device)
     if args.report_from:
         text = report_saved(args)
         print(text)
@@ -292,6 +299,7 @@ def main(argv=None) -> str:
             for label, lib, algo, envs, extra in order:
                 n = args.envs if envs == "ours" else envs
                 spec = {"task": task, "library": lib, "algo": algo, "seed": seed, "frames": frames, "envs": n,
+                        "device": str(device),
                         "eval": 2 if args.quick else EVAL_EPISODES, "extra": extra}
                 res = launch(spec)
                 results.setdefault((task, label, envs), [None] * len(args.seeds))[i] = res
@@ -302,8 +310,9 @@ def main(argv=None) -> str:
                         f.write(json.dumps({"task": task, "label": label, "envs": envs, "n_envs": n, "seed": seed,
                                             "frames": frames, "load": load[-1], **res}) + "\n")
     text = report(results, args)
-    text += (f"\nOne torch thread per run; load average (1 min) over the runs: min {min(load):.1f}, "
-             f"median {statistics.median(load):.1f}, max {max(load):.1f} on {os.cpu_count()} cores.\n")
+    text += (f"\nOne torch thread per run, networks on {device}; load average (1 min) over the runs: "
+             f"min {min(load):.1f}, median {statistics.median(load):.1f}, max {max(load):.1f} on {os.cpu_count()} "
+             "cores.\n")
     print(text)
     if args.update_results:
         update_results(args.update_results, text, argv, args.block)
