@@ -8,8 +8,9 @@ Same files, same run, rounds interleaved (ours, lerobot, raw PyAV, ...), each si
   ``DataLoader(num_workers=0)`` does);
 - sequential: every frame in order, 32 at a time (ours ``rb[i:i+32]``, frames and successors as float32), against
   raw PyAV decoding the whole file to uint8 RGB (``container.decode`` + ``to_ndarray("rgb24")`` or a 1-thread
-  reformatter, the faster); the opt-in outputs as rows of their own (``--variants``): ``uint8``
-  (``video_dtype=torch.uint8``), ``no next`` (``next_video=False``) and both.
+  reformatter, the faster); the opt-in outputs as rows of their own (``--variants``, all three reads): ``uint8``
+  (``video_dtype=torch.uint8``), ``no next`` (``next_video=False``: one decoded frame per index, as lerobot's
+  ``ds[i]`` returns) and both.
 
 lerobot cannot be installed beside torch 2.14: its side runs in another venv (``--lerobot-python``, holding
 lerobot 0.4.4 --no-deps, its dataset packages and torchcodec; see /work/shared/DESIGN.md) in a subprocess.
@@ -71,8 +72,9 @@ def _timed(out: dict, name: str, n: int, fn) -> None:
 
 def ours(root: Path, backend: str, n_single: int, n_batches: int, storage: str = "memory",
          cache_dir: str | None = None, variants: str = "") -> dict:
-    """Frames/s of single, batch32 and sequential reads; ``"sequential <variant>"`` for each of the ``variants``
-    (comma-separated :data:`VARIANTS` labels separated by ``;``) as well."""
+    """Frames/s of single, batch32 and sequential reads; ``"single <variant>"``, ``"batch32 <variant>"`` and
+    ``"sequential <variant>"`` for each of the ``variants`` (:data:`VARIANTS` labels separated by ``;``) as well: the
+    same reads at the same random indices, on the opt-in outputs."""
     rb = load_lerobot(root, batch_size=32, video_backend=backend, progress=False, storage=storage, cache_dir=cache_dir)
     rng = np.random.default_rng(0)
     rb[0]
@@ -82,9 +84,12 @@ def ours(root: Path, backend: str, n_single: int, n_batches: int, storage: str =
     _timed(out, "sequential", _passes(len(rb)) * len(rb), lambda: _sequential(rb))
     for label in filter(None, variants.split(";")):
         options = {k: getattr(torch, v) if k == "video_dtype" else v for k, v in VARIANTS[label].items()}
-        lean = load_lerobot(root, video_backend=backend, progress=False, storage=storage, cache_dir=cache_dir,
-                            **options)
+        lean = load_lerobot(root, batch_size=32, video_backend=backend, progress=False, storage=storage,
+                            cache_dir=cache_dir, **options)
         lean[0:32]
+        at = np.random.default_rng(0).integers(0, len(lean), n_single)  # the default row's indices
+        _timed(out, f"single {label}", n_single, lambda rb=lean, at=at: [rb[int(i)] for i in at])
+        _timed(out, f"batch32 {label}", n_batches * 32, lambda rb=lean: [rb.sample() for _ in range(n_batches)])
         _timed(out, f"sequential {label}", _passes(len(lean)) * len(lean), lambda rb=lean: _sequential(rb))
     return out
 
@@ -168,7 +173,7 @@ def main():
     parser.add_argument("--backends", nargs="+", default=["pyav", "torchcodec"], choices=["pyav", "torchcodec"])
     parser.add_argument("--cache-dir", default="/tmp/rlblocks-lerobot-video-cache", help="memmap caches (scratch)")
     parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS),
-                        help="opt-in outputs whose sequential reads get rows of their own (not for --baseline)")
+                        help="opt-in outputs whose reads get rows of their own (not for --baseline)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     files = load_lerobot(args.dataset, progress=False).meta.video_files
@@ -186,8 +191,8 @@ def main():
                     name = f"rlblocks {label}{storage} ({backend})"
                     for variant in (args.variants if not label else []):
                         rows.setdefault(f"{name}, {variant}", []).append(
-                            {k: got.pop(f"sequential {variant}{clock}") for k, clock in
-                             (("sequential", ""), ("sequential_cpu", "_cpu"))})
+                            {f"{read}{clock}": got.pop(f"{read} {variant}{clock}") for read in
+                             ("single", "batch32", "sequential") for clock in ("", "_cpu")})
                     rows.setdefault(name, []).append(got)
         if Path(args.lerobot_python).exists():
             rows.setdefault(f"lerobot 0.4.4 ({args.lerobot_backend})", []).append(

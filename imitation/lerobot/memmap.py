@@ -97,7 +97,10 @@ class MappedStorage(LazyMemmapStorage):
         """The copy-on-write views of the stored frames (made now if absent, or if the storage was replaced)."""
         plain = self.__dict__.get("_plain")
         if plain is None or plain[0] is not self._storage:
-            plain = (self._storage, self._storage.apply(private_map))
+            # no device, as an in-memory storage's frames have none: samples then equal the in-memory buffer's to the
+            # TensorDict's device too, and setting a transform's non-tensor output (the task strings) skips the
+            # per-element move to "cpu" (0.3 ms a 32-frame slice, the memmap path's only extra cost over memory's)
+            plain = (self._storage, self._storage.apply(private_map).clear_device_())
             self.__dict__["_plain"] = plain
         return plain[1]
 

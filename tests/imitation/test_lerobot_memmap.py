@@ -129,6 +129,7 @@ def test_single_frames_equal_memory_and_never_write_the_cache(tmp_path, reach):
             if isinstance(a.get(key), torch.Tensor):
                 assert a.get(key).dtype == b.get(key).dtype and torch.equal(a.get(key), b.get(key)), (i, key)
         assert type(b["action"]) is torch.Tensor  # a plain tensor, as the in-memory storage gives
+        assert b.device == a.device and mm[i:i + 2].device == mem[i:i + 2].device  # no device, as in memory
     files = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in mm.meta.cache.rglob("*.memmap")}
     want = mem[3]["action"].clone()
     mm[3]["action"].add_(100.0)  # rb[i] is a view of the storage
