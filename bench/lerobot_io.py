@@ -18,7 +18,9 @@ of the per-round ratios (the machine is shared: ratios within a round are the st
 - single-frame access, frames/s: ``rb[i]`` / ``ds[i]`` at random ``i`` (with video: the decoded frame; ours also
   decodes the successor ``("next", key)``);
 - batched video decode, frames/s: ours ``rb.sample()`` of 32 (PyAV, the default); lerobot 32 ``ds[i]`` (torchcodec:
-  its PyAV path needs torchvision's removed ``VideoReader``).
+  its PyAV path needs torchvision's removed ``VideoReader``);
+- on the video dataset, also ours with ``next_video=False`` ("no next"): lerobot's own output, one float32 frame an
+  index (the default decodes each frame's successor too, twice the frames).
 
 Peak RSS is reported above the interpreter's own peak after its imports (torch alone maps ~500 MiB); it counts the
 pages of memory-mapped files a process touched (page cache: shared, and reclaimed under pressure), so the private
@@ -67,9 +69,11 @@ from rlblocks.imitation.lerobot import load_lerobot
 torch.set_num_threads(1)
 root, cache, storage, video, n_batches, n_single, n_video = sys.argv[1], sys.argv[2], sys.argv[3], \
     sys.argv[4] == "1", *map(int, sys.argv[5:8])
+next_video = sys.argv[8] == "1" if len(sys.argv) > 8 else True
 base = status()
 t = time.perf_counter()
-rb = load_lerobot(root, storage=storage, cache_dir=cache, batch_size=256, progress=False)
+rb = load_lerobot(root, storage=storage, cache_dir=cache, batch_size=256, progress=False,
+                  **({} if next_video else {"next_video": False}))
 out = {"load_s": time.perf_counter() - t, "built": rb.meta.cache_built, "n": len(rb)}
 loaded = status()
 rng = np.random.default_rng(0)
@@ -216,11 +220,18 @@ def measure(root: Path, scratch: Path, video: bool, args) -> dict[str, list[dict
             if frames <= args.memory_max:
                 rows.setdefault(f"{label} memory", []).append(run_side([*ours, "memory", flag, *counts], side_env))
             rows.setdefault(f"{label} memmap, reuse", []).append(run_side([*ours, "memmap", flag, *counts], side_env))
+        if video:  # lerobot's own output: one float32 frame an index, no successor (next_video=False)
+            if frames <= args.memory_max:
+                rows.setdefault("rlblocks memory, no next", []).append(
+                    run_side([*ours, "memory", flag, *counts, "0"], env))
+            rows.setdefault("rlblocks memmap, reuse, no next", []).append(
+                run_side([*ours, "memmap", flag, *counts, "0"], env))
         if with_lerobot:
             rows.setdefault("lerobot 0.4.4, reuse", []).append(run_side(lerobot, env))
     shutil.rmtree(scratch / "hf-datasets-cache", ignore_errors=True)
-    order = ("rlblocks memory", "rlblocks memmap, first", "rlblocks memmap, reuse", "rlblocks baseline memory",
-             "rlblocks baseline memmap, reuse", "lerobot 0.4.4, first", "lerobot 0.4.4, reuse")
+    order = ("rlblocks memory", "rlblocks memmap, first", "rlblocks memmap, reuse", "rlblocks memory, no next",
+             "rlblocks memmap, reuse, no next", "rlblocks baseline memory", "rlblocks baseline memmap, reuse",
+             "lerobot 0.4.4, first", "lerobot 0.4.4, reuse")
     return {k: rows[k] for k in order if k in rows}
 
 
@@ -264,7 +275,8 @@ def ratios(results: dict[str, dict[str, list[dict]]]) -> str:
         peer = rows.get("lerobot 0.4.4, reuse", [])
         if not peer or any("error" in r for r in peer):
             continue
-        for loader in ("rlblocks memory", "rlblocks memmap, reuse", "rlblocks baseline memory",
+        for loader in ("rlblocks memory", "rlblocks memmap, reuse", "rlblocks memory, no next",
+                       "rlblocks memmap, reuse, no next", "rlblocks baseline memory",
                        "rlblocks baseline memmap, reuse"):
             runs = rows.get(loader, [])
             if len(runs) != len(peer) or any("error" in r for r in runs):
