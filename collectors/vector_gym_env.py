@@ -99,6 +99,11 @@ class VectorGymEnv(EnvBase):
         use = HopperDirect.applies(env_id, make_kwargs) if direct is None else direct
         self._direct = HopperDirect(self._envs) if use else None
 
+    @property
+    def direct(self) -> bool:
+        """Whether the copies step through MuJoCo directly (:class:`~rlblocks.envs.mujoco_direct.HopperDirect`)."""
+        return self._direct is not None
+
     def _out(self, **entries) -> TensorDict:
         n = self.batch_size[0]
         data = {

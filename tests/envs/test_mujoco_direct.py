@@ -13,7 +13,7 @@ from rlblocks.modules import GaussianSampler, mlp_actor_critic
 def hopper_batches(direct: bool, n: int = 3, steps: int = 120, limit: int = 20):
     torch.manual_seed(0)
     env = VectorGymEnv("Hopper-v5", n, direct=direct, max_episode_steps=limit)
-    assert (env._direct is not None) == direct
+    assert env.direct == direct
     actor, _ = mlp_actor_critic(env, 16)
     actor(env.reset())
     with keep_rng_state():
@@ -40,8 +40,8 @@ def test_vector_env_takes_it_only_where_it_applies():
     assert HopperDirect.applies("Hopper-v5", {}) and HopperDirect.applies("Hopper-v5", {"max_episode_steps": 5})
     assert not HopperDirect.applies("Hopper-v5", {"ctrl_cost_weight": 0.1})
     assert not HopperDirect.applies("Walker2d-v5", {})
-    assert VectorGymEnv("Hopper-v5", 1)._direct is not None  # default: where it applies
-    assert VectorGymEnv("Hopper-v5", 1, ctrl_cost_weight=0.1)._direct is None
-    assert VectorGymEnv("Hopper-v5", 1, direct=False)._direct is None
+    assert VectorGymEnv("Hopper-v5", 1).direct  # default: where it applies
+    assert not VectorGymEnv("Hopper-v5", 1, ctrl_cost_weight=0.1).direct
+    assert not VectorGymEnv("Hopper-v5", 1, direct=False).direct
     with pytest.raises(ValueError, match="direct=True"):
         VectorGymEnv("Pendulum-v1", 1, direct=True)
