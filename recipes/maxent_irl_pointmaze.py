@@ -70,7 +70,8 @@ MAZES = {"umaze": ("PointMaze_UMaze-v3", UMAZE), "medium": ("PointMaze_Medium-v3
 #: minimum mid-run and then rose while the reward grew a negative ring around the goal that a fresh learner did not
 #: cross (seeds 1, 2: transfer 0% with the last iterate; seed 2: 100% with the smallest-gap one, iteration 17).
 #: 10 seeds: transfer 100% on 8, mean 0.83; adding --reward-l2 0.2 gave 7 and 0.75 (bench/RESULTS.md), so not kept.
-#: keep-best now also skips rewards that score the demos below the first batch: 10 fresh seeds, 9 at 100%, mean 0.90
+#: keep-best now also skips rewards that score the demos below the first batch: 20 fresh seeds, 19 at 100%, mean
+#: 0.95 (bench/RESULTS.md)
 PRESETS = {
     "maxent-irl-pointmaze": {},
     "maxent-irl-pointmaze-medium": {"maze": "medium", "start": "1,1", "goal": "2,5", "max_steps": 200,
