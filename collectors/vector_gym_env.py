@@ -93,11 +93,11 @@ class VectorGymEnv(EnvBase):
         self._terminated, self._truncated = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
         from rlblocks.envs.mujoco_direct import HopperDirect
 
-        if direct and not HopperDirect.applies(env_id, make_kwargs):
+        applies = HopperDirect.applies(env_id, make_kwargs)
+        if direct and not applies:
             raise ValueError(f"direct=True steps {HopperDirect.ids} at their default arguments through MuJoCo; got "
                              f"{env_id!r} with {sorted(make_kwargs)}: pass direct=None or False")
-        use = HopperDirect.applies(env_id, make_kwargs) if direct is None else direct
-        self._direct = HopperDirect(self._envs) if use else None
+        self._direct = HopperDirect(self._envs) if (applies if direct is None else direct) else None
 
     @property
     def direct(self) -> bool:

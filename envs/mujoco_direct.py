@@ -51,13 +51,13 @@ class HopperDirect:
     def __init__(self, envs):
         from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
 
-        self.envs = list(envs)
-        self.raw = [env.unwrapped for env in self.envs]
+        envs = list(envs)
+        self.raw = [env.unwrapped for env in envs]
         for raw in self.raw:
             if type(raw) is not HopperEnv or raw.frame_skip != 4 or raw.spec.kwargs:
                 raise ValueError("HopperDirect reproduces Hopper-v5 at its default arguments only (frame_skip 4, "
                                  "no constructor kwargs); use the Gymnasium env's own step")
-        limit = self.envs[0].spec.max_episode_steps
+        limit = envs[0].spec.max_episode_steps
         self.max_steps = np.inf if limit is None else int(limit)
         self.dt = float(self.raw[0].dt)
         n, nq = len(self.raw), self.raw[0].model.nq

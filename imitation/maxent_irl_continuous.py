@@ -93,6 +93,13 @@ def as_episode_rows(data, *, done_key: NestedKey = ("next", "done"), episode_key
     return rows, done
 
 
+def _episodes(rows: TensorDictBase, done: Tensor, keys: tuple, done_key: NestedKey) -> TensorDictBase:
+    """The entries ``keys`` of ``rows [R, T]`` that are present, with the episode ends ``done`` at ``done_key``."""
+    out = rows.select(*(k for k in keys if k in rows.keys(True)))
+    out.set(done_key, done)
+    return out
+
+
 def _call(fn: Callable, rows: TensorDictBase, obs_key: NestedKey, act_key: NestedKey) -> Tensor:
     action = rows.get(act_key, None)
     return fn(rows.get(obs_key)) if action is None else fn(rows.get(obs_key), action)
@@ -222,8 +229,7 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
     best = fallback = (float("inf"), -1, None, None)  # (gap, iteration, policy state, reward state)
     first_rows = None  # the untrained policy's episodes: the first batch
     expert_rows, expert_done = as_episode_rows(demonstrations, done_key=done_key)
-    expert_rows = expert_rows.select(*(k for k in (observation_key, action_key) if k in expert_rows.keys(True)))
-    expert_rows.set(done_key, expert_done)
+    expert_rows = _episodes(expert_rows, expert_done, (observation_key, action_key), done_key)
     mu_e, expert_sums = None, None
     if features is not None:
         expert_sums = discounted_episode_sums(_call(features, expert_rows, observation_key, action_key),
@@ -240,8 +246,7 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
                                    f"iterations * policy_steps * frames_per_batch (or -1)") from None
             rows, done = as_episode_rows(batch, done_key=done_key)
             if first_rows is None:
-                first_rows = rows.select(*(k for k in (observation_key, action_key) if k in rows.keys(True)))
-                first_rows.set(done_key, done)
+                first_rows = _episodes(rows, done, (observation_key, action_key), done_key)
             stats = {}
             if true_reward_key is not None and true_reward_key in rows.keys(True):
                 stats["true_return"] = _episode_stat(rows, done, true_reward_key, "sum")
@@ -252,8 +257,7 @@ def maxent_irl_continuous(collector, reward_model: nn.Module, demonstrations, po
             policy_metrics = {f"policy/{k}": v for k, v in policy_update(batch).items()}
             collector.update_policy_weights_()
         # outer step on the last batch (collected by the policy before its last update), and `replay - 1` older ones
-        policy_rows = rows.select(*(k for k in (observation_key, action_key, log_prob_key) if k in rows.keys(True)))
-        policy_rows.set(done_key, done)
+        policy_rows = _episodes(rows, done, (observation_key, action_key, log_prob_key), done_key)
         recent = [*recent, policy_rows][-replay:]
         r_e = discounted_returns(expert_rows, reward_model, gamma=gamma, **keys)
         r_pi = torch.cat([discounted_returns(b, reward_model, gamma=gamma, **keys) for b in recent])
